@@ -1,0 +1,38 @@
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+APT_PKGS := libgl1 libgomp1 libusb-1.0-0
+
+.PHONY: install sysdeps test demo bench bench-ingest clean
+
+install: sysdeps $(BIN)/spslam-pipeline
+
+sysdeps:
+	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" -ne 0 ] && SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(BIN)/spslam-pipeline: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	@touch $@
+
+test:
+	$(BIN)/pytest -q
+
+demo:
+	$(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240
+	$(BIN)/spslam-pipeline ingest demo/scene demo/ws
+	$(BIN)/spslam-pipeline status demo/ws
+
+bench-ingest:
+	$(BIN)/python bench/bench_ingest.py
+
+bench: bench-ingest
+
+clean:
+	rm -rf demo .pytest_cache

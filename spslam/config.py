@@ -1,0 +1,238 @@
+"""Typed configuration for SP-SLAM and the pipeline around it.
+
+Every hyper-parameter lives in a frozen dataclass with a docstring per field. The defaults are the
+paper's (SP-SLAM, Hong et al.; see DESIGN.md section 4). Recipes (YAML) override them; an unknown key
+is an error, so a typo never silently falls back to a default.
+
+``from_dict`` builds a :class:`Config` from nested plain data; ``to_dict`` is its inverse, so the
+resolved config can be saved and reloaded exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A recipe or override names an unknown key or gives a value of the wrong type."""
+
+
+@dataclass(frozen=True)
+class VolumeConfig:
+    voxel_size: float = 0.04
+    """Edge of a sparse voxel in metres."""
+    truncation: float = 0.08
+    """Truncation distance tr in metres; also the allocation band around observed surfaces."""
+    embed_dim: int = 8
+    """Dimension of the embedding stored at each voxel corner."""
+    fusion: bool = True
+    """Fuse new encoded voxels into the global volume by weighted averaging. False (ablation): only
+    insert corners not yet allocated."""
+    max_depth: float = 10.0
+    """Depth readings beyond this (metres) are ignored when encoding and sampling."""
+    min_depth: float = 0.1
+    """Depth readings below this (metres) are treated as invalid."""
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    hidden: int = 64
+    """Width of the point encoder's hidden layers (3 FC layers: 6 -> 64 -> 64 -> 64 -> 8)."""
+    weights: str = "shipped"
+    """'shipped' for the package's pretrained weights, 'random' for a seeded random encoder
+    (ablation), or a path to a weights file."""
+    full_weight_points: int = 32
+    """A corner's frame weight is min(n / full_weight_points, 1), with n the points pooled there."""
+    normal_radius_px: int = 2
+    """Pixel offset used to estimate normals from the depth image by finite differences."""
+
+
+@dataclass(frozen=True)
+class TriplaneConfig:
+    cell: float = 0.04
+    """Cell size of the colour feature planes in metres."""
+    feat_dim: int = 32
+    """Channels of each colour feature plane."""
+    grow_margin: float = 0.5
+    """Extra extent (metres) added on each side when the planes grow to cover new surface."""
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    hidden: int = 32
+    """Hidden width of the geometry and colour decoders (2 layers each)."""
+    layers: int = 2
+    """Number of hidden layers of each decoder."""
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    n_uniform: int = 32
+    """Nc: samples uniformly spread in [near_factor * D, far_factor * D]."""
+    n_surface: int = 11
+    """Nf: samples within truncation of the observed depth D."""
+    near_factor: float = 0.2
+    """n1: start of the uniform interval as a fraction of the depth."""
+    far_factor: float = 1.02
+    """n2: end of the uniform interval as a fraction of the depth."""
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    rgb: float = 10.0
+    """lambda_rgb."""
+    depth: float = 0.1
+    """lambda_depth."""
+    sdf: float = 1000.0
+    """lambda_sdf."""
+    free_space: float = 20.0
+    """lambda_fs."""
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    enabled: bool = True
+    """False uses the ground-truth poses (mapping-only runs and ablations)."""
+    pixels: int = 1024
+    """Mt: pixels sampled per tracking iteration."""
+    iters: int = 6
+    """It: tracking iterations per frame."""
+    lr_rot: float = 0.001
+    """Adam learning rate of the rotation quaternion."""
+    lr_trans: float = 0.002
+    """Adam learning rate of the translation."""
+    const_velocity: bool = True
+    """Start each frame from a constant-velocity prediction."""
+
+
+@dataclass(frozen=True)
+class PixelDBConfig:
+    per_frame: int = 15000
+    """Mk: pixels of every frame kept in the runtime pixel database."""
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    every: int = 5
+    """Map every this many frames."""
+    pixels: int = 2048
+    """Mp: rays per mapping iteration, spread over the selected frames."""
+    iters: int = 20
+    """Im: mapping iterations per mapping step."""
+    n_recent: int = 20
+    """Most recent frames always selected."""
+    n_covisible: int = 90
+    """Frames drawn among those co-visible with the current frame."""
+    n_random: int = 90
+    """Frames drawn among all earlier frames."""
+    covis_threshold: float = 0.10
+    """A frame is co-visible when more than this fraction of its sampled points land in the current
+    frame."""
+    covis_samples: int = 256
+    """Pixels per frame projected to estimate co-visibility."""
+    lr_embed: float = 0.004
+    """Learning rate of the voxel embeddings."""
+    lr_plane: float = 0.004
+    """Learning rate of the tri-planes."""
+    lr_decoder: float = 0.001
+    """Learning rate of both decoders."""
+    lr_pose: float = 0.001
+    """Learning rate of the selected frames' poses."""
+    strategy: str = "pixeldb"
+    """'pixeldb' (the paper's) or 'keyframe' (the KF-strategy ablation)."""
+    keyframe_every: int = 4
+    """KF strategy: a keyframe every this many frames."""
+    kf_covisible: int = 18
+    """KF strategy: co-visible keyframes per mapping step."""
+    kf_recent: int = 2
+    """KF strategy: most recent keyframes per mapping step."""
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    checkpoint_every: int = 50
+    """Save the whole SLAM state every this many frames."""
+    keep_checkpoints: int = 2
+    """Complete checkpoints kept on disk."""
+    deterministic: bool = True
+    """Use deterministic algorithms (bitwise reproducible on the CPU)."""
+    threads: int = 0
+    """torch intra-op threads; 0 keeps torch's default."""
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    format: str = "auto"
+    """Source layout: auto, tum, replica, scannet, 7scenes, neuralrgbd, redwood, rosbag."""
+    stride: int = 1
+    """Keep every stride-th frame."""
+    start: int = 0
+    """First frame index (after association) to keep."""
+    end: int = -1
+    """One past the last frame index to keep; -1 for all."""
+    compression: str = "zstd"
+    """MCAP chunk compression: zstd, lz4 or none."""
+    max_time_diff: float = 0.02
+    """Maximum timestamp difference (s) when associating colour and depth."""
+
+
+@dataclass(frozen=True)
+class Config:
+    seed: int = 0
+    """One seed drives every random choice."""
+    device: str = "cpu"
+    """Torch device: cpu or cuda."""
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    volume: VolumeConfig = field(default_factory=VolumeConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    triplane: TriplaneConfig = field(default_factory=TriplaneConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    pixeldb: PixelDBConfig = field(default_factory=PixelDBConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    slam: SlamConfig = field(default_factory=SlamConfig)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        return _build(tp, value, where)
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if tp is bool and isinstance(value, bool):
+        return value
+    if tp is str and isinstance(value, str):
+        return value
+    raise ConfigError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+
+
+def _build(cls: type, data: dict, where: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        key = f"{where}.{unknown[0]}" if where else unknown[0]
+        raise ConfigError(f"unknown config key '{key}'")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{where}.{name}" if where else name
+        kwargs[name] = _coerce(value, hints[name], key)
+    return cls(**kwargs)
+
+
+def from_dict(data: dict) -> Config:
+    """Build a Config from nested plain data; missing keys take the paper's defaults."""
+    return _build(Config, data or {})
+
+
+def to_dict(cfg: Any) -> dict:
+    """Nested plain-data form of a config (inverse of :func:`from_dict`)."""
+    return dataclasses.asdict(cfg)
