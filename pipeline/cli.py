@@ -1,0 +1,122 @@
+"""``spslam-pipeline``: thin Click commands. Each parses its options, resolves the config and calls
+one stage function; user errors print as one line with exit code 2 (tracebacks with --debug)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from pipeline.errors import PipelineError
+from pipeline.progress import stage_logger
+from pipeline.recipes import dump_config, load_recipe, load_saved
+from pipeline.workspace import Workspace, atomic_write_text
+
+_DEBUG = {"on": False}
+
+recipe_opt = click.option("--recipe", "-r", default=None,
+                          help="Recipe name (recipes/NAME.yaml) or path. Default: the workspace's "
+                               "saved config, else base.")
+set_opt = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
+                       help="Override a config value, e.g. --set tracking.iters=4 (repeatable).")
+force_opt = click.option("--force", is_flag=True, help="Rerun even if the stage is up to date.")
+
+
+def resolve_config(ws: Workspace, recipe: str | None, sets, default: str = "base"):
+    """The config for a stage run: an explicit recipe, else the workspace's saved config."""
+    if recipe is None and ws.config_path.exists():
+        return load_saved(ws.config_path, sets)
+    return load_recipe(recipe or default, sets)
+
+
+def save_config(ws: Workspace, cfg) -> None:
+    atomic_write_text(ws.config_path, dump_config(cfg))
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show full tracebacks on errors.")
+@click.version_option(package_name="spslam-pipeline")
+def cli(debug: bool) -> None:
+    """Offline SP-SLAM pipeline: RGB-D recordings to trajectories, meshes and reports."""
+    _DEBUG["on"] = debug
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--frames", default=300, show_default=True, help="Number of frames.")
+@click.option("--width", default=640, show_default=True)
+@click.option("--height", default=480, show_default=True)
+@click.option("--noise/--clean", default=False, show_default=True,
+              help="Kinect-like depth and colour noise.")
+@click.option("--seed", default=0, show_default=True)
+def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: int) -> None:
+    """Generate a synthetic indoor RGB-D scene in TUM layout at OUT."""
+    from pipeline.progress import progress_bar
+    from pipeline.synth import SynthOptions, generate
+
+    opts = SynthOptions(frames=frames, width=width, height=height, seed=seed, noise=noise)
+    with progress_bar(frames, "synth", "frame") as bar:
+        res = generate(out, opts, progress=lambda i, n: bar.update(1))
+    click.echo(f"synth: {res.frames} frames at {width}x{height} written to {res.root}")
+
+
+@cli.command()
+@click.argument("src", type=click.Path(path_type=Path))
+@click.argument("ws", type=click.Path(path_type=Path))
+@click.option("--format", "fmt", default=None,
+              type=click.Choice(["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd",
+                                 "redwood", "rosbag"]),
+              help="Source layout (default: the recipe's, normally auto-detect).")
+@click.option("--stride", type=int, default=None, help="Keep every N-th frame.")
+@click.option("--start", type=int, default=None, help="First frame to keep.")
+@click.option("--end", type=int, default=None, help="One past the last frame to keep.")
+@recipe_opt
+@set_opt
+@force_opt
+def ingest(src, ws, fmt, stride, start, end, recipe, sets, force) -> None:
+    """Convert the recording SRC into WS/ingest/scan.mcap."""
+    from pipeline.stages import ingest as stage
+
+    workspace = Workspace(ws)
+    extra = [f"ingest.{k}={v}" for k, v in
+             (("format", fmt), ("stride", stride), ("start", start), ("end", end)) if v is not None]
+    cfg = resolve_config(workspace, recipe, tuple(sets) + tuple(extra))
+    stage.run(workspace, cfg, src, force=force, log=stage_logger(workspace.log_path("ingest")))
+    save_config(workspace, cfg)
+
+
+@cli.command()
+@click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
+def status(ws: Path) -> None:
+    """Print the table of stages of workspace WS."""
+    rows = Workspace(ws).status_rows()
+    click.echo(f"{'stage':<8} {'status':<12} {'key':<13} {'wall s':>8}  ended / error")
+    for r in rows:
+        wall = f"{r['wall_s']:.1f}" if r["wall_s"] is not None else ""
+        tail = r["error"] if r["status"] == "failed" else r["ended"]
+        click.echo(f"{r['stage']:<8} {r['status']:<12} {r['key']:<13} {wall:>8}  {tail}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: one-line errors, exit code 2 for user errors."""
+    try:
+        cli.main(args=argv, standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as e:
+        e.show()
+        sys.exit(e.exit_code)
+    except PipelineError as e:
+        if _DEBUG["on"]:
+            raise
+        click.echo(f"error: {e}", err=True)
+        sys.exit(e.exit_code)
+    except KeyboardInterrupt:
+        click.echo("interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

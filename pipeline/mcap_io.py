@@ -1,0 +1,268 @@
+"""MCAP scans with the Foxglove well-known schemas (protobuf), so a scan opens in Foxglove.
+
+Topics, one message each per frame, all with the frame's timestamp as log time and the frame index
+as the message sequence number:
+
+- ``/camera/color``: ``foxglove.RawImage`` (rgb8, lossless) or ``foxglove.CompressedImage`` (the
+  source's own JPEG bytes);
+- ``/camera/depth``: ``foxglove.RawImage`` 16UC1 in the source's depth units (bit-exact);
+- ``/camera/calibration``: ``foxglove.CameraCalibration`` (pinhole, no distortion);
+- ``/camera/pose_gt``: ``foxglove.PoseInFrame`` in frame ``world``, when ground truth exists;
+- ``/tf``: ``foxglove.FrameTransform`` world -> camera_gt, for the 3D panel.
+
+Poses are camera-to-world in the OpenCV camera frame (x right, y down, z forward). A metadata record
+``spslam.scan`` holds the source format, depth scale, invalid depth values, intrinsics, frame count
+and the sha256 of every source file.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.writer import Writer
+from scipy.spatial.transform import Rotation
+
+from pipeline.errors import InputError
+
+TOPIC_COLOR = "/camera/color"
+TOPIC_DEPTH = "/camera/depth"
+TOPIC_CALIB = "/camera/calibration"
+TOPIC_POSE_GT = "/camera/pose_gt"
+TOPIC_TF = "/tf"
+METADATA_NAME = "spslam.scan"
+FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_POSE_GT)
+
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+
+
+def _stamp(msg_time, t: float) -> None:
+    sec = int(np.floor(t))
+    msg_time.seconds = sec
+    msg_time.nanos = int(round((t - sec) * 1e9)) % 1_000_000_000
+
+
+def _pose_fields(target, T: np.ndarray) -> None:
+    """Fill a foxglove Pose-like (position/orientation) from a 4x4 matrix."""
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x y z w
+    target.position.x, target.position.y, target.position.z = (float(v) for v in T[:3, 3])
+    o = target.orientation
+    o.x, o.y, o.z, o.w = (float(v) for v in q)
+
+
+def pose_matrix(position, orientation) -> np.ndarray:
+    """4x4 camera-to-world from foxglove position / orientation messages."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(
+        [orientation.x, orientation.y, orientation.z, orientation.w]).as_matrix()
+    T[:3, 3] = [position.x, position.y, position.z]
+    return T
+
+
+class ScanWriter:
+    """Writes frames of one scan. Use as a context manager; metadata is written at close."""
+
+    def __init__(self, path: Path, compression: str = "zstd"):
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, compression=_COMPRESSION[compression],
+                              chunk_size=4 * 1024 * 1024)
+        self.count = 0
+
+    def write_frame(self, index: int, t: float, rgb: np.ndarray, depth: np.ndarray,
+                    K: np.ndarray, pose: np.ndarray | None, jpeg: bytes | None = None) -> None:
+        """rgb (H,W,3) uint8; depth (H,W) uint16 in source units; K (3,3); pose 4x4 or None."""
+        h, w = depth.shape
+        ns = int(round(t * 1e9))
+        if jpeg is not None:
+            msg = CompressedImage(frame_id="camera", data=jpeg, format="jpeg")
+        else:
+            msg = RawImage(frame_id="camera", width=w, height=h, encoding="rgb8", step=w * 3,
+                           data=np.ascontiguousarray(rgb).tobytes())
+        _stamp(msg.timestamp, t)
+        self._put(TOPIC_COLOR, msg, ns, index)
+        d = RawImage(frame_id="camera", width=w, height=h, encoding="16UC1", step=w * 2,
+                     data=np.ascontiguousarray(depth, dtype="<u2").tobytes())
+        _stamp(d.timestamp, t)
+        self._put(TOPIC_DEPTH, d, ns, index)
+        self._put(TOPIC_CALIB, _calibration(K, w, h, t), ns, index)
+        if pose is not None:
+            self.write_pose(TOPIC_POSE_GT, index, t, pose, child="camera_gt")
+        self.count += 1
+
+    def write_pose(self, topic: str, index: int, t: float, pose: np.ndarray, child: str) -> None:
+        """A PoseInFrame on ``topic`` plus the matching world -> ``child`` FrameTransform."""
+        ns = int(round(t * 1e9))
+        p = PoseInFrame(frame_id="world")
+        _stamp(p.timestamp, t)
+        _pose_fields(p.pose, pose)
+        self._put(topic, p, ns, index)
+        tf = FrameTransform(parent_frame_id="world", child_frame_id=child)
+        _stamp(tf.timestamp, t)
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose[:3, 3])
+        q = Rotation.from_matrix(pose[:3, :3]).as_quat()
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in q)
+        self._put(TOPIC_TF, tf, ns, index)
+
+    def _put(self, topic: str, msg, ns: int, index: int) -> None:
+        self._writer.write_message(topic, msg, log_time=ns, publish_time=ns, sequence=index)
+
+    def add_metadata(self, data: dict) -> None:
+        """Plain data, stored as JSON strings under the ``spslam.scan`` record."""
+        self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in data.items()})
+
+    def close(self) -> None:
+        self._writer.finish()
+        self._file.flush()
+        self._file.close()
+
+    def __enter__(self) -> "ScanWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.close()
+        else:
+            self._file.close()
+
+
+def _calibration(K: np.ndarray, w: int, h: int, t: float) -> CameraCalibration:
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    c = CameraCalibration(frame_id="camera", width=w, height=h, distortion_model="plumb_bob",
+                          D=[0.0] * 5, K=[float(v) for v in K.reshape(-1)],
+                          R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+                          P=[float(fx), 0, float(cx), 0, 0, float(fy), float(cy), 0, 0, 0, 1.0, 0])
+    _stamp(c.timestamp, t)
+    return c
+
+
+@dataclass
+class ScanFrame:
+    """A decoded frame. rgb (H,W,3) uint8; depth (H,W) float32 metres with 0 = invalid;
+    depth_raw (H,W) uint16 as stored; pose_gt 4x4 camera-to-world (OpenCV frame) or None."""
+
+    index: int
+    timestamp: float
+    rgb: np.ndarray
+    depth: np.ndarray
+    depth_raw: np.ndarray
+    pose_gt: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class ScanInfo:
+    """The ``spslam.scan`` metadata record, decoded."""
+
+    format: str
+    num_frames: int
+    width: int
+    height: int
+    K: np.ndarray
+    depth_scale: float
+    depth_invalid: tuple[int, ...]
+    raw: dict
+
+
+class ScanReader:
+    """Streams frames of a scan MCAP one at a time (never the whole scan in memory)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(self.path, "no such scan file")
+        self.info = self._read_info()
+
+    def _open(self):
+        f = open(self.path, "rb")
+        return f, make_reader(f, decoder_factories=[DecoderFactory()])
+
+    def _read_info(self) -> ScanInfo:
+        f, reader = self._open()
+        try:
+            summary = reader.get_summary()
+            if summary is None:
+                raise InputError(self.path, "truncated or incomplete MCAP (no summary section)")
+            meta = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+        except McapError as e:
+            raise InputError(self.path, f"not a readable MCAP ({e})") from None
+        finally:
+            f.close()
+        if not meta:
+            raise InputError(self.path, f"MCAP has no '{METADATA_NAME}' metadata record")
+        raw = {k: json.loads(v) for k, v in meta[0].metadata.items()}
+        return ScanInfo(format=raw["format"], num_frames=int(raw["num_frames"]),
+                        width=int(raw["width"]), height=int(raw["height"]),
+                        K=np.array(raw["K"], dtype=np.float64).reshape(3, 3),
+                        depth_scale=float(raw["depth_scale"]),
+                        depth_invalid=tuple(raw.get("depth_invalid", [0])), raw=raw)
+
+    def __len__(self) -> int:
+        return self.info.num_frames
+
+    def __iter__(self) -> Iterator[ScanFrame]:
+        f, reader = self._open()
+        try:
+            parts: dict = {}
+            current = None
+            msgs = reader.iter_decoded_messages(topics=list(FRAME_TOPICS), log_time_order=True)
+            for _schema, _channel, message, decoded in msgs:
+                if current is not None and message.sequence != current:
+                    yield self._frame(current, parts)
+                    parts = {}
+                current = message.sequence
+                parts[_channel.topic] = (message.log_time, decoded)
+            if current is not None:
+                yield self._frame(current, parts)
+        except McapError as e:
+            raise InputError(self.path, f"corrupt MCAP ({e})") from None
+        finally:
+            f.close()
+
+    def _frame(self, index: int, parts: dict) -> ScanFrame:
+        if TOPIC_COLOR not in parts or TOPIC_DEPTH not in parts:
+            raise InputError(self.path, f"frame {index} lacks colour or depth")
+        log_time, depth_msg = parts[TOPIC_DEPTH]
+        depth_raw = decode_raw_image(depth_msg)
+        valid = ~np.isin(depth_raw, self.info.depth_invalid)
+        depth = np.where(valid, depth_raw.astype(np.float32) / self.info.depth_scale, 0.0)
+        pose = None
+        if TOPIC_POSE_GT in parts:
+            p = parts[TOPIC_POSE_GT][1].pose
+            pose = pose_matrix(p.position, p.orientation)
+        return ScanFrame(index=index, timestamp=log_time / 1e9,
+                         rgb=decode_color(parts[TOPIC_COLOR][1]),
+                         depth=depth.astype(np.float32), depth_raw=depth_raw, pose_gt=pose)
+
+
+def decode_raw_image(msg) -> np.ndarray:
+    """foxglove.RawImage -> (H,W,3) uint8 for rgb8, (H,W) uint16 for 16UC1."""
+    if msg.encoding == "rgb8":
+        arr = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)
+        return arr[:, : msg.width * 3].reshape(msg.height, msg.width, 3)
+    if msg.encoding in ("16UC1", "mono16"):
+        arr = np.frombuffer(msg.data, "<u2").reshape(msg.height, msg.step // 2)
+        return arr[:, : msg.width].astype(np.uint16)
+    raise ValueError(f"unsupported RawImage encoding {msg.encoding!r}")
+
+
+def decode_color(msg) -> np.ndarray:
+    """RawImage (rgb8) or CompressedImage (jpeg/png) -> (H,W,3) uint8 RGB."""
+    if hasattr(msg, "encoding"):
+        return decode_raw_image(msg)
+    bgr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("cannot decode compressed colour image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

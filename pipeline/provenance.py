@@ -1,0 +1,43 @@
+"""Provenance stored with every stage's outputs: enough to verify and reproduce an archived scan."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import platform
+import sys
+from pathlib import Path
+
+from pipeline.workspace import code_version
+
+PACKAGES = ("torch", "numpy", "scipy", "open3d-cpu", "open3d", "mcap", "mcap-protobuf-support",
+            "foxglove-schemas-protobuf", "protobuf", "opencv-python-headless", "trimesh",
+            "pymeshlab", "rosbags", "scikit-image", "click", "pyyaml")
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def provenance(stage: str, config: dict, inputs: dict, key: str, extra: dict | None = None) -> dict:
+    return {
+        "stage": stage,
+        "key": key,
+        "code_version": code_version(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "packages": package_versions(),
+        "config": config,
+        "inputs": inputs,
+        **(extra or {}),
+    }
+
+
+def write_provenance(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")

@@ -1,0 +1,47 @@
+# The paper's defaults (SP-SLAM, DESIGN.md section 4). Every dataset recipe inherits this file.
+# Only keys that differ from the dataclass defaults need to be written; they are spelled out here
+# so the recipe documents the method.
+seed: 0
+device: cpu
+volume:
+  voxel_size: 0.04
+  truncation: 0.08
+  embed_dim: 8
+  fusion: true
+encoder:
+  hidden: 64
+  weights: shipped
+triplane:
+  cell: 0.04
+decoder:
+  hidden: 32
+  layers: 2
+render:
+  n_uniform: 32
+  n_surface: 11
+  near_factor: 0.2
+  far_factor: 1.02
+loss:
+  rgb: 10.0
+  depth: 0.1
+  sdf: 1000.0
+  free_space: 20.0
+tracking:
+  pixels: 1024
+  iters: 6
+  lr_rot: 0.001
+  lr_trans: 0.002
+pixeldb:
+  per_frame: 15000
+mapping:
+  every: 5
+  pixels: 2048
+  iters: 20
+  n_recent: 20
+  n_covisible: 90
+  n_random: 90
+  covis_threshold: 0.10
+  lr_embed: 0.004
+  lr_plane: 0.004
+  lr_decoder: 0.001
+  lr_pose: 0.001

@@ -1,0 +1,53 @@
+"""Shared test helpers: tiny generated scenes and CLI invocation."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pipeline.cli import main
+
+_CACHE: dict = {}
+
+
+def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 48,
+               noise: bool = False) -> Path:
+    """A copy of a small generated TUM-layout scene (generated once per session)."""
+    from pipeline.synth import SynthOptions, generate
+
+    key = (frames, width, height, noise)
+    if key not in _CACHE:
+        base = Path(tmp_path.parent.parent) / f"scene-cache-{frames}-{width}-{height}-{noise}"
+        if not base.exists():
+            generate(base, SynthOptions(frames=frames, width=width, height=height, noise=noise))
+        _CACHE[key] = base
+    dst = tmp_path / "scene"
+    shutil.copytree(_CACHE[key], dst)
+    return dst
+
+
+def run_cli(capsys, *args) -> tuple[int, str, str]:
+    """Run ``spslam-pipeline ARGS`` in-process; return (exit code, stdout, stderr)."""
+    code = 0
+    try:
+        main([str(a) for a in args])
+    except SystemExit as e:
+        code = int(e.code or 0)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def assert_one_line_error(code: int, err: str, *needles: str) -> None:
+    assert code == 2, f"exit code {code}, stderr: {err}"
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, f"expected one error line, got: {err!r}"
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in lines[0], f"{n!r} not in {lines[0]!r}"
+
+
+def skip_unless(cond: bool, reason: str) -> None:
+    if not cond:
+        pytest.skip(reason)

@@ -1,0 +1,55 @@
+import pytest
+
+from pipeline.errors import RecipeError
+from pipeline.recipes import RECIPES_DIR, dump_config, load_recipe, load_saved, parse_overrides
+from spslam.config import Config
+
+
+def test_base_is_the_paper_defaults():
+    assert load_recipe("base") == Config()
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in RECIPES_DIR.glob("*.yaml")))
+def test_every_recipe_loads(name):
+    load_recipe(name)
+
+
+def test_inheritance_and_dataset_values():
+    tum = load_recipe("tum")
+    assert tum.tracking.iters == 6 and tum.mapping.iters == 30
+    assert load_recipe("7scenes").mapping.iters == 30
+    assert load_recipe("7scenes").ingest.format == "7scenes"
+    assert load_recipe("replica").tracking.iters == 4
+
+
+def test_overrides_and_types():
+    cfg = load_recipe("base", ["tracking.iters=3", "volume.fusion=false", "loss.rgb=5"])
+    assert cfg.tracking.iters == 3 and cfg.volume.fusion is False and cfg.loss.rgb == 5.0
+    assert parse_overrides(["a.b.c=x"]) == {"a": {"b": {"c": "x"}}}
+
+
+def test_unknown_key_is_an_error(tmp_path):
+    with pytest.raises(RecipeError, match="unknown config key 'tracking.iterz'"):
+        load_recipe("base", ["tracking.iterz=3"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("inherit: base\nvolume:\n  voxelsize: 0.05\n")
+    with pytest.raises(RecipeError, match="bad.yaml.*volume.voxelsize"):
+        load_recipe(str(bad))
+
+
+def test_wrong_type_and_unparsable(tmp_path):
+    with pytest.raises(RecipeError, match="expected int"):
+        load_recipe("base", ["tracking.iters=many"])
+    bad = tmp_path / "broken.yaml"
+    bad.write_text("volume: [unclosed\n")
+    with pytest.raises(RecipeError, match="broken.yaml: cannot parse"):
+        load_recipe(str(bad))
+    with pytest.raises(RecipeError, match="no such recipe"):
+        load_recipe("nonexistent")
+
+
+def test_resolved_config_round_trip(tmp_path):
+    cfg = load_recipe("tum", ["seed=7"])
+    p = tmp_path / "config.yaml"
+    p.write_text(dump_config(cfg))
+    assert load_saved(p) == cfg
