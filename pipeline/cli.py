@@ -87,6 +87,24 @@ def ingest(src, ws, fmt, stride, start, end, recipe, sets, force) -> None:
 
 
 @cli.command()
+@click.argument("ws", type=click.Path(path_type=Path))
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+              help="Torch device (default: the config's, normally cpu).")
+@recipe_opt
+@set_opt
+@force_opt
+def slam(ws, device, recipe, sets, force) -> None:
+    """Run the SLAM pass on WS's ingested scan (resumes from the newest checkpoint)."""
+    from pipeline.stages import slam as stage
+
+    workspace = Workspace(ws)
+    extra = (f"device={device}",) if device else ()
+    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
+    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("slam")))
+    save_config(workspace, cfg)
+
+
+@cli.command()
 @click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
 def status(ws: Path) -> None:
     """Print the table of stages of workspace WS."""

@@ -213,17 +213,27 @@ class ScanReader:
         return self.info.num_frames
 
     def __iter__(self) -> Iterator[ScanFrame]:
+        return self.iter_frames(0)
+
+    def iter_frames(self, start: int = 0) -> Iterator[ScanFrame]:
+        """Frames with index >= ``start``, in order; earlier frames are skipped undecoded."""
         f, reader = self._open()
+        factory = DecoderFactory()
+        decoders: dict = {}
         try:
             parts: dict = {}
             current = None
-            msgs = reader.iter_decoded_messages(topics=list(FRAME_TOPICS), log_time_order=True)
-            for _schema, _channel, message, decoded in msgs:
+            for schema, channel, message in reader.iter_messages(topics=list(FRAME_TOPICS),
+                                                                 log_time_order=True):
+                if message.sequence < start:
+                    continue
                 if current is not None and message.sequence != current:
                     yield self._frame(current, parts)
                     parts = {}
                 current = message.sequence
-                parts[_channel.topic] = (message.log_time, decoded)
+                if schema.id not in decoders:
+                    decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+                parts[channel.topic] = (message.log_time, decoders[schema.id](message.data))
             if current is not None:
                 yield self._frame(current, parts)
         except McapError as e:

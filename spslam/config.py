@@ -35,6 +35,11 @@ class VolumeConfig:
     """Depth readings beyond this (metres) are ignored when encoding and sampling."""
     min_depth: float = 0.1
     """Depth readings below this (metres) are treated as invalid."""
+    band_voxels: int = 3
+    """Allocation dilation, in voxels per axis, around the corners that encoded points reach. A ray
+    sample within tr of the observed depth D lies within tr * |d| of the observed point (|d| the
+    ray direction's length with camera z = 1, up to about 1.5 at wide-angle image corners), so
+    ceil(1.5 * tr / voxel_size) = 3 makes every such sample find all 8 corners of its voxel."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,10 @@ class EncoderConfig:
     """A corner's frame weight is min(n / full_weight_points, 1), with n the points pooled there."""
     normal_radius_px: int = 2
     """Pixel offset used to estimate normals from the depth image by finite differences."""
+    pixel_stride: int = 1
+    """Encode every pixel_stride-th pixel per image axis (normals still use the full image).
+    1 encodes every pixel (about 1 s per 640x480 frame on 2 CPU cores); the corner weights
+    min(n / full_weight_points, 1) see the reduced density."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +67,8 @@ class TriplaneConfig:
     """Channels of each colour feature plane."""
     grow_margin: float = 0.5
     """Extra extent (metres) added on each side when the planes grow to cover new surface."""
+    init_std: float = 0.01
+    """Standard deviation of the normal init of new tri-plane cells."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +133,8 @@ class MappingConfig:
     """Mp: rays per mapping iteration, spread over the selected frames."""
     iters: int = 20
     """Im: mapping iterations per mapping step."""
+    iters_first: int = 100
+    """Mapping iterations on the first frame, when the decoders are still untrained."""
     n_recent: int = 20
     """Most recent frames always selected."""
     n_covisible: int = 90

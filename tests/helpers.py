@@ -13,7 +13,7 @@ _CACHE: dict = {}
 
 
 def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 48,
-               noise: bool = False) -> Path:
+               noise: bool = False, name: str = "scene") -> Path:
     """A copy of a small generated TUM-layout scene (generated once per session)."""
     from pipeline.synth import SynthOptions, generate
 
@@ -23,7 +23,7 @@ def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 4
         if not base.exists():
             generate(base, SynthOptions(frames=frames, width=width, height=height, noise=noise))
         _CACHE[key] = base
-    dst = tmp_path / "scene"
+    dst = tmp_path / name
     shutil.copytree(_CACHE[key], dst)
     return dst
 

@@ -1,0 +1,148 @@
+"""Stage ``slam``: ``WS/ingest/scan.mcap`` -> trajectory, scene model, pixel database, per-frame
+stats and an MCAP of the estimated poses.
+
+Every ``slam.checkpoint_every`` frames the whole SLAM state is saved atomically under
+``WS/checkpoints/slam/<key>/``; a rerun after a crash resumes from the newest complete checkpoint
+(a damaged one is skipped with a warning). Checkpoints are keyed by the stage key, so a changed
+config or input never resumes from a stale state.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from pipeline.checkpoints import load_latest, save_checkpoint
+from pipeline.errors import StageError
+from pipeline.mcap_io import ScanReader, ScanWriter
+from pipeline.progress import progress_bar
+from pipeline.provenance import provenance, write_provenance
+from pipeline.trajectory import write_tum
+from pipeline.workspace import ARTIFACTS, Workspace
+from spslam.config import Config, to_dict
+from spslam.slam import SpSlam
+
+SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
+                 "tracking", "pixeldb", "mapping", "slam")
+
+
+@dataclass(frozen=True)
+class SlamResult:
+    """What the stage produced."""
+
+    out_dir: Path
+    frames: int
+    skipped: bool
+    summary: dict
+
+
+def stage_config(cfg: Config) -> dict:
+    """The parts of the config that change the slam stage's result."""
+    full = to_dict(cfg)
+    return {k: full[k] for k in SLAM_SECTIONS}
+
+
+def _setup_torch(cfg: Config) -> None:
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise StageError(f"device '{cfg.device}' requested but CUDA is not available")
+    if cfg.slam.threads > 0:
+        torch.set_num_threads(cfg.slam.threads)
+    torch.use_deterministic_algorithms(cfg.slam.deterministic, warn_only=True)
+
+
+def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
+    K = torch.tensor(reader.info.K, dtype=torch.float32)
+    slam = SpSlam(cfg, K, reader.info.width, reader.info.height)
+    start, timestamps = 0, []
+    resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device)
+    if resumed is not None:
+        start, state = resumed
+        slam.load_state_dict(state["slam"])
+        timestamps = list(state["timestamps"])
+        log(f"slam: resuming from checkpoint at frame {start}")
+    every = max(cfg.slam.checkpoint_every, 1)
+    with progress_bar(len(reader), "slam", "frame") as bar:
+        bar.update(start)
+        for frame in reader.iter_frames(start):
+            gt = None if frame.pose_gt is None else torch.from_numpy(frame.pose_gt)
+            slam.step(torch.from_numpy(frame.rgb.copy()), torch.from_numpy(frame.depth.copy()), gt)
+            timestamps.append(frame.timestamp)
+            bar.update(1)
+            done = frame.index + 1
+            if done % every == 0 and done < len(reader):
+                save_checkpoint(ckpt_dir, done, {"slam": slam.state_dict(),
+                                                 "timestamps": timestamps},
+                                keep=cfg.slam.keep_checkpoints)
+    return slam, timestamps
+
+
+def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
+    names = ARTIFACTS["slam"]
+    poses = slam.poses_matrix().cpu().numpy().astype(np.float64)
+    write_tum(tmp / names["trajectory"], timestamps, poses)
+    torch.save(slam.field.state_dict(), tmp / names["model"])
+    torch.save(slam.pixeldb.state_dict(), tmp / names["pixeldb"])
+    rows = [dataclasses.asdict(s) for s in slam.stats]
+    with open(tmp / names["stats"], "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) + ["timestamp"])
+        w.writeheader()
+        for r, t in zip(rows, timestamps):
+            w.writerow({**r, "timestamp": f"{t:.6f}"})
+    with ScanWriter(tmp / names["poses_mcap"]) as mc:
+        for i, (t, T) in enumerate(zip(timestamps, poses)):
+            mc.write_pose("/slam/pose", i, t, T, child="camera_est")
+    return _summary(slam)
+
+
+def _summary(slam: SpSlam) -> dict:
+    st = slam.stats
+    track = [s.track_ms / s.track_iters for s in st if s.track_iters]
+    mapping = [s.map_ms / s.map_iters for s in st if s.map_iters and s.frame > 0]
+    return {
+        "frames": len(st),
+        "voxels": slam.field.volume.num_voxels,
+        "model_mb": round(slam.field.nbytes / 1e6, 3),
+        "pixeldb_mb": round(slam.pixeldb.nbytes / 1e6, 3),
+        "track_ms_per_iter": round(float(np.mean(track)), 2) if track else None,
+        "map_ms_per_iter": round(float(np.mean(mapping)), 2) if mapping else None,
+    }
+
+
+def run(ws: Workspace, cfg: Config, force: bool = False,
+        log: Callable[[str], None] = print) -> SlamResult:
+    """Run the SLAM pass on the workspace's ingested scan."""
+    rec = ws.require_done("ingest")
+    scan = ws.artifact("ingest", "scan")
+    inputs = {"scan": rec["outputs"][ARTIFACTS["ingest"]["scan"]]}
+    scfg = stage_config(cfg)
+
+    def body(tmp: Path, key: str) -> dict:
+        _setup_torch(cfg)
+        reader = ScanReader(scan)
+        ckpt_dir = ws.checkpoint_dir("slam", key)
+        t0 = time.perf_counter()
+        slam, timestamps = _run_loop(reader, cfg, ckpt_dir, log)
+        wall = time.perf_counter() - t0
+        summary = _write_outputs(tmp, slam, timestamps)
+        summary["loop_s"] = round(wall, 2)
+        write_provenance(tmp / ARTIFACTS["slam"]["provenance"],
+                         provenance("slam", scfg, inputs, key, {"summary": summary}))
+        return summary
+
+    outcome = ws.run_stage("slam", scfg, inputs, body, force=force, log=log)
+    summary = outcome.record.get("result", {})
+    if not outcome.skipped:
+        shutil.rmtree(ws.checkpoint_dir("slam", outcome.key), ignore_errors=True)
+        log(f"slam: {summary.get('frames')} frames, {summary.get('voxels')} voxels, "
+            f"model {summary.get('model_mb')} MB, "
+            f"tracking {summary.get('track_ms_per_iter')} ms/it, "
+            f"mapping {summary.get('map_ms_per_iter')} ms/it")
+    return SlamResult(outcome.out_dir, summary.get("frames", 0), outcome.skipped, summary)

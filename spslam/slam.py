@@ -1,0 +1,195 @@
+"""The SP-SLAM loop. Its whole state is a state dict of tensors and plain data, saved and resumed.
+
+For every frame ``k``:
+
+1. **Tracking.** Frame 0 is the identity. Later frames start from a constant-velocity prediction
+   and are tracked against the frozen field (:mod:`spslam.tracking`). With ``tracking.enabled``
+   false the ground-truth pose is used instead (mapping-only runs).
+2. **Encoding and fusion.** The depth is back-projected with the tracked pose, encoded by the
+   point encoder at voxel corners and fused into the global sparse volume.
+3. **Pixel database.** ``Mk`` random pixels of the frame are stored.
+4. **Mapping** every ``mapping.every`` frames (and on frame 0, with ``mapping.iters_first``
+   iterations): select frames (:mod:`spslam.selection`) and optimise the scene and their poses
+   (:mod:`spslam.mapping`).
+
+All randomness comes from one CPU generator seeded with ``cfg.seed``; its state is part of the
+state dict, so a resumed run continues the same random sequence and, on the CPU with
+deterministic settings, gives the same numbers as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from spslam.config import Config
+from spslam.encoder import load_encoder
+from spslam.field import SceneField
+from spslam.geometry import depth_to_camera_points, matrix_to_pose7, pose7_to_matrix
+from spslam.mapping import map_step
+from spslam.pixeldb import PixelDB
+from spslam.selection import covisibility, select_frames, select_keyframes
+from spslam.tracking import constant_velocity, track_frame
+
+IDENTITY7 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+
+
+@dataclass
+class FrameStats:
+    """Per-frame record of the loop (plain data)."""
+
+    frame: int
+    track_loss: float
+    track_iters: int
+    track_ms: float
+    map_iters: int
+    map_ms: float
+    map_loss: float
+    voxels: int
+
+
+class SpSlam:
+    """Incremental SP-SLAM over frames of one camera.
+
+    Args:
+        cfg: the resolved config.
+        K: (3, 3) intrinsics; width, height: image size.
+    """
+
+    def __init__(self, cfg: Config, K: Tensor, width: int, height: int):
+        self.cfg = cfg
+        self.device = torch.device(cfg.device)
+        self.K = K.to(self.device, torch.float32)
+        self.width, self.height = width, height
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.field = SceneField(cfg, self.device)
+        self.encoder = load_encoder(cfg.encoder.weights, cfg.seed, self.device, cfg.encoder.hidden,
+                                    cfg.volume.embed_dim)
+        self.pixeldb = PixelDB(cfg.pixeldb.per_frame, self.device,
+                               min_depth=cfg.volume.min_depth, max_depth=cfg.volume.max_depth)
+        self.poses = torch.zeros(0, 7, device=self.device)
+        self.covis_pts = torch.zeros(0, cfg.mapping.covis_samples, 3, device=self.device)
+        self.covis_valid = torch.zeros(0, cfg.mapping.covis_samples, dtype=torch.bool,
+                                       device=self.device)
+        self.keyframes: list[int] = []
+        self.stats: list[FrameStats] = []
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.poses.shape[0])
+
+    def poses_matrix(self) -> Tensor:
+        """(N, 4, 4) estimated camera-to-world poses."""
+        return pose7_to_matrix(self.poses.detach())
+
+    # ---------------------------------------------------------------------------------- loop
+    def step(self, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None = None) -> FrameStats:
+        """Process the next frame: rgb (H, W, 3) uint8, depth (H, W) float metres (0 invalid),
+        gt_pose (4, 4) used only when tracking is disabled."""
+        k = self.num_frames
+        rgb = rgb.to(self.device)
+        depth = depth.to(self.device, torch.float32)
+        t0 = time.perf_counter()
+        pose, loss, iters = self._track(k, rgb, depth, gt_pose)
+        track_ms = (time.perf_counter() - t0) * 1e3
+        self.poses = torch.cat([self.poses, pose[None].to(self.poses)])
+        self.field.integrate(depth, self.K, pose, self.encoder, self.cfg)
+        self.pixeldb.add_frame(k, rgb, depth, self.gen)
+        self._add_covis_points(k)
+        if self.cfg.mapping.strategy == "keyframe" and k % self.cfg.mapping.keyframe_every == 0:
+            self.keyframes.append(k)
+        t1 = time.perf_counter()
+        map_iters, map_loss = self._map(k)
+        stats = FrameStats(k, loss, iters, track_ms, map_iters,
+                           (time.perf_counter() - t1) * 1e3, map_loss, self.field.volume.num_voxels)
+        self.stats.append(stats)
+        return stats
+
+    def _track(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None):
+        tc = self.cfg.tracking
+        if not tc.enabled:
+            if gt_pose is None:
+                raise ValueError(f"frame {k}: tracking is disabled but the frame has no pose")
+            return matrix_to_pose7(gt_pose.to(self.device, torch.float64)).float(), float("nan"), 0
+        if k == 0:
+            return torch.tensor(IDENTITY7, device=self.device), float("nan"), 0
+        init = self.poses[k - 1]
+        if tc.const_velocity and k >= 2:
+            init = constant_velocity(self.poses[k - 2], self.poses[k - 1])
+        res = track_frame(self.field, rgb.float() / 255.0, depth, self.K, init, self.cfg, self.gen)
+        return res.pose, res.loss, len(res.losses)
+
+    def _add_covis_points(self, k: int) -> None:
+        s = self.cfg.mapping.covis_samples
+        uv, _, d = self.pixeldb.frame_pixels(k)
+        uv, d = uv[:s], d[:s]
+        n = d.numel()
+        pts = torch.zeros(1, s, 3, device=self.device)
+        if n:
+            x = (uv[:, 0].float() - self.K[0, 2]) / self.K[0, 0] * d
+            y = (uv[:, 1].float() - self.K[1, 2]) / self.K[1, 1] * d
+            pts[0, :n] = torch.stack([x, y, d], dim=-1)
+        valid = torch.zeros(1, s, dtype=torch.bool, device=self.device)
+        valid[0, :n] = True
+        self.covis_pts = torch.cat([self.covis_pts, pts])
+        self.covis_valid = torch.cat([self.covis_valid, valid])
+
+    def covisibility(self, k: int) -> Tensor:
+        """(k + 1,) co-visibility of every frame so far with frame k."""
+        T = self.poses_matrix()
+        return covisibility(self.covis_pts, self.covis_valid, T, T[k], self.K,
+                            self.width, self.height)
+
+    def _map(self, k: int) -> tuple[int, float]:
+        mc = self.cfg.mapping
+        if k % mc.every != 0 or mc.iters <= 0 and k > 0:
+            return 0, float("nan")
+        covis = self.covisibility(k).cpu()
+        if mc.strategy == "keyframe":
+            ids = select_keyframes(k, torch.tensor(self.keyframes, dtype=torch.int64), covis, mc,
+                                   self.gen)
+        else:
+            ids = select_frames(k, covis, mc, self.gen)
+        iters = mc.iters_first if k == 0 else mc.iters
+        res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
+                       iters=iters, optimise_poses=self.cfg.tracking.enabled)
+        return len(res.losses), (res.losses[-1] if res.losses else float("nan"))
+
+    # ---------------------------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """The whole state: tensors and plain data only (``torch.load(weights_only=True)``)."""
+        return {
+            "frame": self.num_frames,
+            "field": self.field.state_dict(),
+            "poses": self.poses.detach().cpu().clone(),
+            "pixeldb": self.pixeldb.state_dict(),
+            "covis_pts": self.covis_pts.cpu().clone(),
+            "covis_valid": self.covis_valid.cpu().clone(),
+            "keyframes": list(self.keyframes),
+            "rng": self.gen.get_state(),
+            "stats": [vars(s).copy() for s in self.stats],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.field.load_state_dict(state["field"])
+        self.poses = state["poses"].to(self.device)
+        self.pixeldb.load_state_dict(state["pixeldb"])
+        self.covis_pts = state["covis_pts"].to(self.device)
+        self.covis_valid = state["covis_valid"].to(self.device)
+        self.keyframes = list(state["keyframes"])
+        self.gen.set_state(state["rng"])
+        self.stats = [FrameStats(**s) for s in state["stats"]]
+
+
+def model_size_mb(field: SceneField) -> float:
+    """Scene model size in MB (10^6 bytes)."""
+    return field.nbytes / 1e6
+
+
+def camera_points(depth: Tensor, K: Tensor) -> Tensor:
+    """Camera-frame points of the valid pixels of a depth map, (N, 3)."""
+    pts, valid = depth_to_camera_points(depth, K)
+    return pts[valid]

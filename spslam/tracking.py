@@ -1,0 +1,106 @@
+"""Per-frame camera tracking: optimise one pose against the frozen scene field.
+
+The pose is a 7-vector (tx, ty, tz, qx, qy, qz, qw) (see :mod:`spslam.geometry`), optimised with
+Adam, separate learning rates for the quaternion and the translation. Each iteration draws ``Mt``
+random pixels with valid depth. The pose of minimum loss over the iterations is kept (the loss at
+iteration i is that of the pose before step i, so the initial pose is a candidate too). Only the
+pose receives gradients: the map is frozen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from spslam.config import Config
+from spslam.geometry import matrix_to_pose7, pixel_rays, pose7_to_matrix
+from spslam.losses import total_loss
+from spslam.render import render_rays
+
+
+@dataclass
+class TrackResult:
+    """Outcome of tracking one frame."""
+
+    pose: Tensor
+    """(7,) the pose of minimum loss."""
+    loss: float
+    """Its loss."""
+    losses: list[float]
+    """Loss at every iteration."""
+
+
+def constant_velocity(prev2: Tensor, prev1: Tensor) -> Tensor:
+    """Constant-velocity prediction ``T_k = T_{k-1} T_{k-2}^{-1} T_{k-1}`` of 7-vector poses."""
+    a, b = pose7_to_matrix(prev2), pose7_to_matrix(prev1)
+    return matrix_to_pose7(b @ torch.linalg.inv(a) @ b)
+
+
+class PixelSampler:
+    """Draws random pixels among those with valid depth of one frame (precomputed once)."""
+
+    def __init__(self, depth: Tensor, min_depth: float, max_depth: float):
+        if depth.ndim != 2:
+            raise ValueError(f"depth must be (H, W), got {tuple(depth.shape)}")
+        valid = torch.isfinite(depth) & (depth > min_depth) & (depth <= max_depth)
+        self.flat = torch.nonzero(valid.reshape(-1)).squeeze(1)
+        self.width = depth.shape[1]
+
+    def __len__(self) -> int:
+        return int(self.flat.numel())
+
+    def sample(self, n: int, gen: torch.Generator) -> Tensor:
+        """(n, 2) int64 pixel coordinates (u, v), uniformly with replacement."""
+        pick = torch.randint(0, len(self), (n,), generator=gen).to(self.flat.device)
+        f = self.flat[pick]
+        return torch.stack([f % self.width, f // self.width], dim=-1)
+
+
+def frame_loss(field, uv: Tensor, pose: Tensor, K: Tensor, rgb: Tensor, depth: Tensor,
+               cfg: Config, gen: torch.Generator | None) -> Tensor:
+    """Loss of rendering pixels ``uv`` of a frame from ``pose`` (one (7,) or one per pixel).
+
+    rgb (H, W, 3) float in [0, 1] and depth (H, W) metres are the frame's images.
+    """
+    u, v = uv[:, 0], uv[:, 1]
+    origins, dirs = pixel_rays(uv.to(pose.dtype), K, pose)
+    d_gt = depth[v, u]
+    out = render_rays(field, origins, dirs, d_gt, cfg, generator=gen)
+    loss, _ = total_loss(out, rgb[v, u], d_gt, cfg.loss, cfg.volume.truncation)
+    return loss
+
+
+def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg: Config,
+                gen: torch.Generator) -> TrackResult:
+    """Track one frame.
+
+    Args:
+        field: the scene field (frozen here).
+        rgb: (H, W, 3) float in [0, 1]; depth: (H, W) metres (0 = invalid).
+        K: (3, 3); init: (7,) starting pose; gen: CPU generator for pixel and sample draws.
+    """
+    tc = cfg.tracking
+    sampler = PixelSampler(depth, cfg.volume.min_depth, cfg.volume.max_depth)
+    if len(sampler) == 0 or tc.iters <= 0:
+        return TrackResult(init.detach().clone(), float("nan"), [])
+    trans = init[:3].detach().clone().requires_grad_(True)
+    quat = init[3:].detach().clone().requires_grad_(True)
+    opt = torch.optim.Adam([{"params": [quat], "lr": tc.lr_rot},
+                            {"params": [trans], "lr": tc.lr_trans}])
+    best_loss, best_pose, losses = float("inf"), init.detach().clone(), []
+    for _ in range(tc.iters):
+        uv = sampler.sample(tc.pixels, gen)
+        pose = torch.cat([trans, quat])
+        loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
+        value = float(loss.detach())
+        losses.append(value)
+        if value < best_loss:
+            best_loss, best_pose = value, pose.detach().clone()
+        opt.zero_grad(set_to_none=True)
+        loss.backward(inputs=[trans, quat])
+        opt.step()
+    q = best_pose[3:] / best_pose[3:].norm()
+    best_pose = torch.cat([best_pose[:3], torch.where(q[3] < 0, -q, q)])
+    return TrackResult(best_pose, best_loss, losses)

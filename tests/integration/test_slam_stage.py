@@ -1,0 +1,108 @@
+"""The slam stage: outputs, a killed run resumes to the same numbers, bad checkpoints."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.checkpoints import list_checkpoints
+from pipeline.mcap_io import ScanReader
+from pipeline.trajectory import read_tum
+from tests.helpers import assert_one_line_error, run_cli, tiny_scene
+
+FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
+        "--set", "tracking.pixels=128", "--set", "mapping.pixels=256",
+        "--set", "pixeldb.per_frame=500", "--set", "slam.checkpoint_every=2"]
+
+
+def _ingested(tmp_path, capsys, name="ws", frames=8):
+    scene = tiny_scene(tmp_path, frames=frames, name=f"scene-{name}")
+    ws = tmp_path / name
+    code, _, err = run_cli(capsys, "ingest", scene, ws, "--recipe", "synthetic")
+    assert code == 0, err
+    return scene, ws
+
+
+def _model(ws: Path) -> dict:
+    return torch.load(ws / "slam" / "model.pt", weights_only=True)
+
+
+def test_slam_outputs(tmp_path, capsys):
+    _, ws = _ingested(tmp_path, capsys)
+    code, out, err = run_cli(capsys, "slam", ws, *FAST)
+    assert code == 0, err
+    t, poses = read_tum(ws / "slam" / "trajectory.txt")
+    assert len(t) == 8 and np.allclose(poses[0], np.eye(4))
+    t_scan = [f.timestamp for f in ScanReader(ws / "ingest" / "scan.mcap")]
+    np.testing.assert_allclose(t, t_scan, atol=1e-6)
+    rec = json.loads((ws / "manifest.json").read_text())["stages"]["slam"]
+    assert rec["status"] == "done" and rec["result"]["frames"] == 8
+    assert rec["result"]["voxels"] > 0 and rec["result"]["model_mb"] > 0
+    assert (ws / "slam" / "poses.mcap").stat().st_size > 0
+    assert not (ws / "checkpoints" / "slam").exists() or not any((ws / "checkpoints" / "slam").rglob("*.pt"))
+    code, out, _ = run_cli(capsys, "slam", ws, *FAST)
+    assert code == 0 and "up to date" in out
+
+
+def test_slam_without_ingest_is_one_line(tmp_path, capsys):
+    code, _, err = run_cli(capsys, "slam", tmp_path / "empty-ws")
+    assert_one_line_error(code, err, "ingest")
+
+
+def test_killed_slam_resumes_to_identical_result(tmp_path, capsys):
+    _, ws_a = _ingested(tmp_path, capsys, "ws_a")
+    code, _, err = run_cli(capsys, "slam", ws_a, *FAST)
+    assert code == 0, err
+    _, ws_b = _ingested(tmp_path, capsys, "ws_b")
+    env = dict(os.environ, SPSLAM_NO_PROGRESS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "slam", str(ws_b), *FAST],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline, killed = time.time() + 300, False
+    while time.time() < deadline and proc.poll() is None:
+        ck = [p for p in (ws_b / "checkpoints" / "slam").rglob("ckpt-*.pt.sha256")]
+        if any("00000004" in p.name for p in ck):
+            proc.send_signal(signal.SIGKILL)
+            killed = True
+            break
+        time.sleep(0.01)
+    proc.wait()
+    assert killed, "slam finished before it could be killed"
+    assert json.loads((ws_b / "manifest.json").read_text())["stages"]["slam"]["status"] == "running"
+    code, out, err = run_cli(capsys, "slam", ws_b, *FAST)
+    assert code == 0, err
+    assert "resuming from checkpoint at frame" in out
+    assert (ws_a / "slam" / "trajectory.txt").read_text() == (ws_b / "slam" / "trajectory.txt").read_text()
+    ma, mb = _model(ws_a), _model(ws_b)
+    assert ma.keys() == mb.keys()
+    for k in ma:
+        assert torch.equal(ma[k], mb[k]), k
+
+
+def test_corrupt_newest_checkpoint_falls_back(tmp_path, capsys):
+    """A damaged newest checkpoint is skipped with a warning; the run still completes."""
+    from pipeline.checkpoints import save_checkpoint
+    from pipeline.recipes import load_saved
+    from pipeline.stages.slam import stage_config
+    from pipeline.workspace import Workspace
+
+    _, ws = _ingested(tmp_path, capsys)
+    code, _, err = run_cli(capsys, "slam", ws, *FAST, "--set", "slam.checkpoint_every=100")
+    assert code == 0, err
+    ref = (ws / "slam" / "trajectory.txt").read_text()
+    w = Workspace(ws)
+    key = w.record("slam")["key"]
+    ck = w.checkpoint_dir("slam", key)
+    ck.mkdir(parents=True)
+    (ck / "ckpt-00000006.pt").write_bytes(b"garbage")
+    (ck / "ckpt-00000006.pt.sha256").write_text("0" * 64 + "\n")
+    code, out, err = run_cli(capsys, "slam", ws, *FAST, "--set", "slam.checkpoint_every=100", "--force")
+    assert code == 0, err
+    assert "ckpt-00000006.pt" in out and "skipped" in out
+    assert (ws / "slam" / "trajectory.txt").read_text() == ref
+    assert list_checkpoints(ck) == [] or not ck.exists()
