@@ -55,7 +55,10 @@ def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: in
     from pipeline.progress import progress_bar
     from pipeline.synth import SynthOptions, generate
 
-    opts = SynthOptions(frames=frames, width=width, height=height, seed=seed, noise=noise)
+    try:
+        opts = SynthOptions(frames=frames, width=width, height=height, seed=seed, noise=noise)
+    except ValueError as e:
+        raise click.BadParameter(str(e)) from None
     with progress_bar(frames, "synth", "frame") as bar:
         res = generate(out, opts, progress=lambda i, n: bar.update(1))
     click.echo(f"synth: {res.frames} frames at {width}x{height} written to {res.root}")

@@ -1,0 +1,358 @@
+"""Deterministic synthetic RGB-D sequences in TUM RGB-D layout, with exact ground truth.
+
+A seeded room (:mod:`pipeline.synth_scene`) is ray cast on the CPU with open3d from a smooth
+hand-held camera path. Conventions, shared with the rest of the project:
+
+- poses are camera-to-world 4x4 in the OpenCV camera frame (x right, y down, z forward); the world
+  frame is z up, metres;
+- pinhole model: pixel (u, v) has its centre at (u, v); the ray of pixel (u, v) has camera-frame
+  direction ((u - cx) / fx, (v - cy) / fy, 1), so the ray parameter at the hit is the z-depth;
+  fx = fy = width * 525 / 640, cx = (width - 1) / 2, cy = (height - 1) / 2;
+- depth PNGs are uint16 with 5000 units per metre, 0 = no measurement.
+
+Output of :func:`generate` (timestamps ``1000 + i / fps`` with 6 decimals, the same in every file)::
+
+    rgb/<t>.png  depth/<t>.png  rgb.txt  depth.txt  groundtruth.txt  intrinsics.json
+    mesh.ply (ground-truth mesh, world frame, vertex colours)  synth.json (options, seed, version)
+
+The clean mode writes the exact render (depth rounded to the PNG grid only). ``noise=True`` adds a
+Kinect-like model: depth-dependent Gaussian noise, disparity quantisation, dropouts at grazing angles,
+at depth edges and in random holes, colour noise and a slow exposure drift.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from pipeline.errors import InputError
+from pipeline.synth_scene import Scene, build_scene, raycaster, scene_mesh, surface_colour
+
+VERSION = 1
+DEPTH_SCALE = 5000
+PATH_PERIOD = 12.0
+"""Seconds per loop of the (closed, periodic) camera path."""
+MIN_CLEARANCE = 0.45
+"""Metres between every camera centre on the path and the nearest surface."""
+MAX_STEP, MAX_TURN = 0.018, 1.8
+"""Largest camera motion between frames at 30 fps: metres, degrees."""
+_KINECT_DISPARITY = 0.075 * 580.0 * 8.0
+"""Baseline (m) x focal length (px) x 1/8-pixel disparity steps of a Kinect-like sensor."""
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What to generate. The scene and the camera path depend on ``seed`` only (not on the frame
+    count or the resolution), so a short or small run shows the start of the same sequence."""
+
+    frames: int = 300
+    width: int = 640
+    height: int = 480
+    seed: int = 0
+    noise: bool = False
+    """Kinect-like depth and colour noise (seeded)."""
+    fps: float = 30.0
+
+    def __post_init__(self):
+        if self.frames < 1 or self.width < 8 or self.height < 8 or self.seed < 0 or not self.fps > 0:
+            raise ValueError(f"invalid synth options: {self}")
+
+
+@dataclass(frozen=True)
+class SynthResult:
+    """Where :func:`generate` wrote the sequence; ``intrinsics`` is the content of intrinsics.json."""
+
+    root: Path
+    frames: int
+    intrinsics: dict
+    mesh_path: Path
+    trajectory_path: Path
+
+
+def intrinsics_for(width: int, height: int) -> dict:
+    """Pinhole intrinsics (pixel centres at integer coordinates) and the depth scale."""
+    f = width * 525.0 / 640.0
+    return {"fx": f, "fy": f, "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0,
+            "width": int(width), "height": int(height), "depth_scale": DEPTH_SCALE}
+
+
+def timestamps(frames: int, fps: float) -> list[str]:
+    """The frame timestamps as written in every file: ``1000 + i / fps``, 6 decimals."""
+    return [f"{1000.0 + i / fps:.6f}" for i in range(frames)]
+
+
+# ---------------------------------------------------------------- camera path
+
+
+def _waves(rng: np.random.Generator, harmonics, amp: tuple[float, float], dims: int = 3) -> tuple:
+    """Seeded sum-of-sinusoids term: (harmonics (K,), amplitudes (dims, K), phases (dims, K))."""
+    k = np.asarray(harmonics, dtype=np.float64)
+    return k, rng.uniform(*amp, (dims, len(k))), rng.uniform(0, 2 * np.pi, (dims, len(k)))
+
+
+def _eval_waves(waves: tuple, t: np.ndarray) -> np.ndarray:
+    """(N, dims) values at times t (N,) of a :func:`_waves` term; harmonic k has period PATH_PERIOD / k."""
+    k, amp, ph = waves
+    return np.einsum("ck,nck->nc", amp, np.sin(2 * np.pi / PATH_PERIOD * k * t[:, None, None] + ph))
+
+
+def _path_params(rng: np.random.Generator) -> dict:
+    """Seeded amplitudes and phases of the periodic path (positions in metres, angles in radians)."""
+    return {
+        "dir": float(rng.choice([-1.0, 1.0])), "phase": rng.uniform(0, 2 * np.pi),
+        "radius": np.array([rng.uniform(0.55, 0.8), rng.uniform(0.35, 0.5)]),
+        "height": rng.uniform(1.3, 1.5),
+        "drift": _waves(rng, [2, 3], (0.03, 0.08)),  # slow wandering of the loop
+        "shake": _waves(rng, rng.choice(np.arange(7, 16), 3, replace=False), (0.002, 0.005)),  # hand tremor
+        "lead": rng.uniform(1.3, 1.9),  # how far (radians) the target runs ahead of the camera
+        "lead_wave": _waves(rng, [2], (0.05, 0.15), dims=1),
+        "target_r": np.array([rng.uniform(1.6, 2.0), rng.uniform(1.3, 1.6)]),
+        "target_z": rng.uniform(0.6, 0.9), "target_wave": _waves(rng, [3], (0.1, 0.2), dims=1),
+        "jitter": _waves(rng, rng.choice(np.arange(4, 12), 3, replace=False), tuple(np.radians([0.3, 0.7]))),
+    }
+
+
+def _path_eval(p: dict, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera centres (N, 3), look-at targets (N, 3) and (roll, pitch, yaw) jitter (N, 3) in radians
+    at times t (N,) seconds. The camera loops once per PATH_PERIOD around the room's middle; the
+    target loops on a wider ellipse near the furniture, ahead of the camera."""
+    theta = p["dir"] * 2 * np.pi / PATH_PERIOD * t + p["phase"]
+    pos = np.stack([p["radius"][0] * np.cos(theta), p["radius"][1] * np.sin(theta),
+                    np.full_like(t, p["height"])], 1)
+    pos += _eval_waves(p["drift"], t) + _eval_waves(p["shake"], t)
+    ang = theta + p["dir"] * (p["lead"] + _eval_waves(p["lead_wave"], t)[:, 0])
+    target_z = p["target_z"] + _eval_waves(p["target_wave"], t)[:, 0]
+    target = np.stack([p["target_r"][0] * np.cos(ang), p["target_r"][1] * np.sin(ang), target_z], 1)
+    return pos, target, _eval_waves(p["jitter"], t)
+
+
+def _look_at(pos: np.ndarray, target: np.ndarray, jitter: np.ndarray) -> np.ndarray:
+    """Camera-to-world poses (N, 4, 4), OpenCV frame, z towards the target, x level with the floor
+    (world z up), then rotated in the camera frame by the small (roll, pitch, yaw) jitter (N, 3)."""
+    f = target - pos
+    f /= np.linalg.norm(f, axis=1, keepdims=True)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    d = np.cross(f, r)
+    jit = Rotation.from_euler("zxy", jitter).as_matrix()  # about camera z (roll), x (pitch), y (yaw)
+    poses = np.tile(np.eye(4), (len(pos), 1, 1))
+    poses[:, :3, :3] = np.stack([r, d, f], axis=2) @ jit
+    poses[:, :3, 3] = pos
+    return poses
+
+
+def camera_poses(seed: int, times: np.ndarray, rc: o3d.t.geometry.RaycastingScene) -> np.ndarray:
+    """Camera-to-world poses (N, 4, 4) at ``times`` (N,) seconds. The path is periodic; parameters
+    are redrawn (deterministically) until the whole loop keeps ``MIN_CLEARANCE`` from every surface
+    and, sampled at 30 Hz, moves less than ``MAX_STEP`` metres and ``MAX_TURN`` degrees per step."""
+    rng = np.random.default_rng([seed, 1])
+    loop = np.arange(int(PATH_PERIOD * 30) + 1) / 30.0
+    for _ in range(50):
+        params = _path_params(rng)
+        poses = _look_at(*_path_eval(params, loop))
+        clearance = rc.compute_distance(o3d.core.Tensor(poses[:, :3, 3].astype(np.float32))).numpy()
+        step, turn = path_steps(poses)
+        if clearance.min() >= MIN_CLEARANCE and step.max() <= MAX_STEP and turn.max() <= MAX_TURN:
+            return _look_at(*_path_eval(params, np.asarray(times, dtype=np.float64)))
+    raise RuntimeError("no collision-free camera path found")  # a bug in the scene layout
+
+
+def path_steps(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and rotation angle (degrees) between consecutive poses (N, 4, 4): two (N-1,)."""
+    step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    rel = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
+    return step, np.degrees(Rotation.from_matrix(rel).magnitude())
+
+
+def pose_line(stamp: str, pose: np.ndarray) -> str:
+    """A TUM trajectory line ``t tx ty tz qx qy qz qw`` (camera-to-world, qw >= 0, 9 decimals)."""
+    q = Rotation.from_matrix(pose[:3, :3]).as_quat()
+    q = -q if q[3] < 0 else q
+    return stamp + "".join(f" {v:.9f}" for v in (*pose[:3, 3], *q))
+
+
+def parse_pose_line(line: str) -> np.ndarray:
+    """The camera-to-world 4x4 pose of a TUM trajectory line."""
+    vals = [float(v) for v in line.split()[1:8]]
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(vals[3:]).as_matrix()
+    pose[:3, 3] = vals[:3]
+    return pose
+
+
+# ---------------------------------------------------------------- rendering
+
+
+def pixel_rays(intr: dict) -> np.ndarray:
+    """Camera-frame ray directions (H, W, 3) with z = 1: pixel (u, v) -> ((u-cx)/fx, (v-cy)/fy, 1)."""
+    u, v = np.meshgrid(np.arange(intr["width"], dtype=np.float64),
+                       np.arange(intr["height"], dtype=np.float64))
+    return np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"], np.ones_like(u)], axis=2)
+
+
+def render(scene: Scene, rc: o3d.t.geometry.RaycastingScene, pose: np.ndarray, rays: np.ndarray):
+    """Ray cast one view. ``rays`` (H, W, 3) from :func:`pixel_rays`, ``pose`` camera-to-world 4x4.
+
+    Returns ``depth`` (H, W) float64 z-depth in metres (0 where nothing is hit), ``rgb`` (H, W, 3)
+    float64 in [0, 1], and ``cos_inc`` (H, W): |cos| of the angle between ray and surface normal."""
+    h, w, _ = rays.shape
+    dirs = np.einsum("nc,kc->nk", rays.reshape(-1, 3), pose[:3, :3])  # R @ ray (einsum: no BLAS threads)
+    cast = np.concatenate([np.broadcast_to(pose[:3, 3], dirs.shape), dirs], axis=1).astype(np.float32)
+    hit = rc.cast_rays(o3d.core.Tensor(cast))
+    t_hit = hit["t_hit"].numpy().astype(np.float64)
+    gid = hit["geometry_ids"].numpy()
+    normals = hit["primitive_normals"].numpy().astype(np.float64)
+    ok = np.isfinite(t_hit)
+    pts = pose[:3, 3] + t_hit[:, None] * dirs
+    rgb = np.zeros((len(dirs), 3))
+    valid = np.flatnonzero(ok)
+    order = valid[np.argsort(gid[valid], kind="stable")]  # pixels grouped by object
+    ids, starts = np.unique(gid[order], return_index=True)
+    for k, sel in zip(ids, np.split(order, starts[1:])):
+        rgb[sel] = surface_colour(scene, int(k), pts[sel], normals[sel])
+    cos_inc = np.abs(np.einsum("nc,nc->n", normals, dirs)) / np.linalg.norm(dirs, axis=1)
+    depth = np.where(ok, t_hit, 0.0)
+    return depth.reshape(h, w), rgb.reshape(h, w, 3), np.where(ok, cos_inc, 0.0).reshape(h, w)
+
+
+# ---------------------------------------------------------------- sensor model
+
+
+def _edge_mask(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Pixels at depth discontinuities (a 4-neighbour differs by > 3 cm + 1 % of the depth),
+    dilated by a seeded random amount."""
+    pad = np.pad(depth, 1, mode="edge")
+    diff = np.max([np.abs(pad[1:-1, 1:-1] - pad[y:y + depth.shape[0], x:x + depth.shape[1]])
+                   for y, x in ((0, 1), (2, 1), (1, 0), (1, 2))], axis=0)
+    edge = diff > 0.03 + 0.01 * depth
+    r = max(1, round(depth.shape[1] / 320))
+    grown = cv2.dilate(edge.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+    return edge | (grown & (rng.random(depth.shape) < 0.5))
+
+
+def _hole_mask(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """A few random elliptical holes (sizes relative to the image width)."""
+    mask = np.zeros(shape, np.uint8)
+    for _ in range(rng.poisson(3)):
+        centre = (int(rng.integers(shape[1])), int(rng.integers(shape[0])))
+        axes = tuple(int(max(1, a)) for a in rng.uniform(0.004, 0.02, 2) * shape[1])
+        cv2.ellipse(mask, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    return mask.astype(bool)
+
+
+def noisy_depth(depth: np.ndarray, cos_inc: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Kinect-like depth (H, W) metres, 0 = dropout, from the exact z-depth (H, W) and |cos| of the
+    incidence angle (H, W): Gaussian noise of std 1.2 mm + 1.9 mm (z - 0.4)^2, disparity
+    quantisation (1/8 px at 0.075 m x 580 px), dropouts at grazing angles (ramp 72-82 degrees),
+    at depth edges, in random holes, and below 0.4 m."""
+    angle = np.degrees(np.arccos(np.clip(cos_inc, 0.0, 1.0)))
+    grazing = rng.random(depth.shape) < np.clip((angle - 72.0) / 10.0, 0.0, 1.0)
+    drop = grazing | _edge_mask(depth, rng) | _hole_mask(depth.shape, rng) | (depth < 0.4)
+    z = depth + rng.standard_normal(depth.shape) * (0.0012 + 0.0019 * (depth - 0.4) ** 2)
+    disparity = np.round(_KINECT_DISPARITY / np.maximum(z, 1e-3))
+    z = _KINECT_DISPARITY / np.maximum(disparity, 1.0)
+    return np.where(drop | (depth <= 0), 0.0, z)
+
+
+def noisy_rgb(rgb: np.ndarray, gain: float, rng: np.random.Generator) -> np.ndarray:
+    """Colour (H, W, 3) in [0, 1] times the exposure ``gain``, plus Gaussian noise of std 2.5/255."""
+    return np.clip(rgb * gain + rng.standard_normal(rgb.shape) * (2.5 / 255.0), 0.0, 1.0)
+
+
+def exposure_gains(seed: int, times: np.ndarray) -> np.ndarray:
+    """Slow, smooth exposure drift (N,) around 1 (about +-8 %) at ``times`` seconds."""
+    ph = np.random.default_rng([seed, 2]).uniform(0, 2 * np.pi, 2)
+    w = 2 * np.pi * np.asarray(times, dtype=np.float64)
+    return 1.0 + 0.05 * np.sin(w / 6.3 + ph[0]) + 0.03 * np.sin(w / 2.9 + ph[1])
+
+
+def depth_to_png(depth: np.ndarray) -> np.ndarray:
+    """Metres (H, W) to uint16 at 5000 units per metre; 0 stays 0, beyond 65535/5000 m becomes 0."""
+    units = np.round(depth * DEPTH_SCALE)
+    return np.where((units > 0) & (units <= 65535), units, 0).astype(np.uint16)
+
+
+# ---------------------------------------------------------------- output
+
+
+def _write_lists(root: Path, stamps: list[str], pose_lines: list[str]) -> None:
+    for kind, title in (("rgb", "color images"), ("depth", "depth maps")):
+        lines = [f"# {title}", "# file: 'spslam-pipeline synth'", "# timestamp filename"]
+        lines += [f"{s} {kind}/{s}.png" for s in stamps]
+        (root / f"{kind}.txt").write_text("\n".join(lines) + "\n")
+    head = ["# ground truth trajectory",
+            "# file: 'spslam-pipeline synth' (camera-to-world, OpenCV camera frame)",
+            "# timestamp tx ty tz qx qy qz qw"]
+    (root / "groundtruth.txt").write_text("\n".join(head + pose_lines) + "\n")
+
+
+def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene) -> None:
+    (root / "intrinsics.json").write_text(json.dumps(intr, indent=2) + "\n")
+    meta = {"generator": "pipeline.synth", "version": VERSION, "seed": opts.seed, "options": asdict(opts),
+            "depth_scale": DEPTH_SCALE, "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
+            "objects": [o.name for o in scene.objects]}
+    (root / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
+    if not o3d.io.write_triangle_mesh(str(root / "mesh.ply"), scene_mesh(scene), write_ascii=False,
+                                      write_vertex_normals=True, write_vertex_colors=True):
+        raise OSError(f"could not write {root / 'mesh.ply'}")
+
+
+def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamps, progress) -> None:
+    rays = pixel_rays(intrinsics_for(opts.width, opts.height))
+    times = np.arange(opts.frames) / opts.fps
+    gains = exposure_gains(opts.seed, times)
+    (root / "rgb").mkdir()
+    (root / "depth").mkdir()
+    for i, (stamp, pose) in enumerate(zip(stamps, poses)):
+        depth, rgb, cos_inc = render(scene, rc, pose, rays)
+        if opts.noise:
+            rng = np.random.default_rng([opts.seed, 3, i])
+            depth, rgb = noisy_depth(depth, cos_inc, rng), noisy_rgb(rgb, gains[i], rng)
+        colour = np.round(rgb * 255.0).astype(np.uint8)
+        cv2.imwrite(str(root / "rgb" / f"{stamp}.png"), cv2.cvtColor(colour, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "depth" / f"{stamp}.png"), depth_to_png(depth))
+        if progress is not None:
+            progress(i + 1, opts.frames)
+
+
+def generate(out: Path, opts: SynthOptions = SynthOptions(),
+             progress: Callable[[int, int], None] | None = None) -> SynthResult:
+    """Write a synthetic sequence to the folder ``out`` (new, or empty) and return where it lies.
+
+    The folder is built next to ``out`` under ``<name>.partial`` and renamed into place at the end,
+    so a crash never leaves a half-written sequence at ``out``. ``progress(done, total)`` is called
+    after each frame. The same options give byte-identical files."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(out, "output folder exists and is not empty")
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        scene = build_scene(opts.seed)
+        rc = raycaster(scene)
+        stamps = timestamps(opts.frames, opts.fps)
+        gt = camera_poses(opts.seed, np.arange(opts.frames) / opts.fps, rc)
+        lines = [pose_line(s, p) for s, p in zip(stamps, gt)]
+        poses = [parse_pose_line(line) for line in lines]  # render exactly what the file says
+        intr = intrinsics_for(opts.width, opts.height)
+        _write_lists(tmp, stamps, lines)
+        _write_meta(tmp, opts, intr, scene)
+        _write_frames(tmp, opts, scene, rc, poses, stamps, progress)
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return SynthResult(out, opts.frames, intr, out / "mesh.ply", out / "groundtruth.txt")

@@ -1,0 +1,367 @@
+"""The procedural indoor scene behind the synthetic RGB-D generator (:mod:`pipeline.synth`).
+
+World frame: metres, z up, floor at z = 0. The room spans x in [-2.5, 2.5], y in [-2, 2] and
+z in [0, 2.7]; its six surfaces face inwards, furniture faces outwards. The camera moves in the
+free middle of the room, so furniture stands along the walls, in the corners and (low) in the centre.
+
+Every surface point's colour is a procedural function of the 3D point, the object it belongs to and
+the surface normal (:func:`surface_colour`): a soft checkerboard, stripes or a second noise layer,
+mixed between two colours and modulated by smooth multi-octave value noise, so that colour has
+gradients everywhere. The function is view-independent, so images rendered from different poses and
+the vertex colours of the ground-truth mesh agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.ndimage import map_coordinates
+
+ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT = 2.5, 2.0, 2.7
+GRID_STEP = 0.05
+"""Edge length (m) of the grids that planar faces are split into (vertex-colour resolution)."""
+WALL_GAP = 0.02
+"""Gap (m) between furniture and the wall behind it (no coincident faces)."""
+NOISE_GRID = 32
+_LIGHT = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+_OCTAVES = ((1.0, 0.55), (2.07, 0.3), (4.31, 0.15))
+
+
+@dataclass(frozen=True, eq=False)
+class Texture:
+    """A procedural surface texture. Colours are RGB in [0, 1]; directions are unit 3-vectors."""
+
+    kind: str  # "checker", "stripes" or "noise"
+    base: np.ndarray
+    accent: np.ndarray
+    dir_a: np.ndarray
+    dir_b: np.ndarray
+    period: float  # metres per pattern cycle
+    noise_freq: float  # cycles per metre of the lowest noise octave
+    noise_offset: np.ndarray  # (3,) shift into the noise lattice, decorrelates objects
+
+
+@dataclass(frozen=True, eq=False)
+class SceneObject:
+    """One textured triangle mesh: ``vertices`` (V, 3) float64 world metres, ``triangles`` (T, 3)
+    int32, counter-clockwise seen from outside (room surfaces: from inside the room)."""
+
+    name: str
+    vertices: np.ndarray
+    triangles: np.ndarray
+    texture: Texture
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """The whole room. ``noise_grid`` is the (G, G, G) periodic value-noise lattice in [0, 1]."""
+
+    objects: tuple[SceneObject, ...]
+    noise_grid: np.ndarray
+
+
+# ---------------------------------------------------------------- mesh primitives
+
+
+def _quad(origin, u, v, step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
+    """Rectangle ``origin + s u + t v`` (s, t in [0, 1]) as a grid of triangles with normal u x v."""
+    origin, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
+    nu = max(1, int(np.ceil(np.linalg.norm(u) / step - 1e-9)))
+    nv = max(1, int(np.ceil(np.linalg.norm(v) / step - 1e-9)))
+    s, t = np.linspace(0.0, 1.0, nu + 1), np.linspace(0.0, 1.0, nv + 1)
+    verts = origin + s[:, None, None] * u + t[None, :, None] * v
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    a = (i * (nv + 1) + j).ravel()
+    b, d = a + nv + 1, a + 1
+    tris = np.concatenate([np.stack([a, b, b + 1], 1), np.stack([a, b + 1, d], 1)])
+    return verts.reshape(-1, 3), tris.astype(np.int32)
+
+
+def _merge(parts) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate (vertices, triangles) pairs into one mesh."""
+    verts, tris, offset = [], [], 0
+    for v, t in parts:
+        verts.append(v)
+        tris.append(t + offset)
+        offset += len(v)
+    return np.concatenate(verts), np.concatenate(tris).astype(np.int32)
+
+
+def _box_faces(lo, hi, inward: bool = False, skip_bottom: bool = False):
+    """The six faces of the axis-aligned box [lo, hi], as a list of (vertices, triangles) pairs,
+    facing out (or in for the room). Order: -x, +x, -y, +y, -z, +z (minus skipped)."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    ext = hi - lo
+    faces = []
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        u, v = np.zeros(3), np.zeros(3)
+        u[i], v[j] = ext[i], ext[j]
+        for side in (0, 1):
+            if k == 2 and side == 0 and skip_bottom:
+                continue
+            origin = lo.copy()
+            if side:
+                origin[k] = hi[k]
+            outward_positive = bool(side) != inward  # u x v = +e_k
+            faces.append(_quad(origin, u, v) if outward_positive else _quad(origin, v, u))
+    return faces
+
+
+def _box(lo, hi, skip_bottom: bool = True):
+    return _merge(_box_faces(lo, hi, skip_bottom=skip_bottom))
+
+
+def _o3d_arrays(mesh: o3d.geometry.TriangleMesh, shift) -> tuple[np.ndarray, np.ndarray]:
+    verts = np.asarray(mesh.vertices, dtype=np.float64) + np.asarray(shift, dtype=np.float64)
+    return verts, np.asarray(mesh.triangles, dtype=np.int32)
+
+
+def _cylinder(base_xy, z0: float, radius: float, height: float):
+    """Upright closed cylinder standing at height ``z0`` on the point ``base_xy``."""
+    split = max(1, int(round(height / 0.1)))
+    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius, height, resolution=48, split=split)
+    return _o3d_arrays(mesh, (base_xy[0], base_xy[1], z0 + height / 2))
+
+
+def _sphere(centre, radius: float):
+    return _o3d_arrays(o3d.geometry.TriangleMesh.create_sphere(radius, resolution=24), centre)
+
+
+# ---------------------------------------------------------------- textures
+
+
+def _unit_dirs(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two pattern directions, far from every axis and from each other, so that the pattern shows
+    (as a 2D checker or stripes) on every axis-aligned plane."""
+    while True:
+        a, b = (x / np.linalg.norm(x) for x in rng.normal(size=(2, 3)))
+        if np.all(np.abs(a) < 0.85) and np.all(np.abs(b) < 0.85) and np.all(np.abs(np.cross(a, b)) > 0.25):
+            return a, b
+
+
+def _colour(rng: np.random.Generator, sat=(0.3, 0.75), val=(0.45, 0.9)) -> np.ndarray:
+    """A random RGB colour from a hue, saturation and value range."""
+    h, s, v = rng.random(), rng.uniform(*sat), rng.uniform(*val)
+    k = (np.array([5.0, 3.0, 1.0]) + h * 6.0) % 6.0
+    return v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+
+
+def _texture(rng: np.random.Generator, kind: str | None = None, base=None, accent=None,
+             period=None) -> Texture:
+    """A random texture; any argument given fixes that aspect."""
+    kind = kind or ("checker", "stripes", "noise")[rng.integers(3)]
+    base = _colour(rng) if base is None else np.asarray(base, dtype=np.float64)
+    accent = _colour(rng) if accent is None else np.asarray(accent, dtype=np.float64)
+    a, b = _unit_dirs(rng)
+    period = float(rng.uniform(0.12, 0.45)) if period is None else float(period)
+    return Texture(kind, base, accent, a, b, period, float(rng.uniform(2.0, 4.5)),
+                   rng.uniform(0.0, NOISE_GRID, size=3))
+
+
+def fbm(grid: np.ndarray, pts: np.ndarray, freq: float, offset: np.ndarray) -> np.ndarray:
+    """Smooth value noise of the (N, 3) points, three octaves, returned (N,) in [0, 1].
+    Lattice values are interpolated with a smoothstep fade, so the noise is C1 everywhere."""
+    total = np.zeros(len(pts))
+    for k, (mult, weight) in enumerate(_OCTAVES):
+        c = pts * (freq * mult) + offset + 7.31 * k
+        fl = np.floor(c)
+        fr = c - fl
+        coords = (fl + fr * fr * (3.0 - 2.0 * fr)).T
+        total += weight * map_coordinates(grid, coords, order=1, mode="grid-wrap", prefilter=False)
+    return np.clip(0.5 + 2.0 * (total - 0.5), 0.0, 1.0)
+
+
+def surface_colour(scene: Scene, obj: int, pts: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """RGB in [0, 1], (N, 3), of the (N, 3) world points on object ``obj`` with unit normals (N, 3)."""
+    tex = scene.objects[obj].texture
+    if tex.kind == "noise":
+        pat = fbm(scene.noise_grid, pts, 1.0 / tex.period, tex.noise_offset + 11.0)
+    else:
+        sa = np.sin(2.0 * np.pi / tex.period * np.einsum("nc,c->n", pts, tex.dir_a))
+        if tex.kind == "checker":
+            sa = sa * np.sin(2.0 * np.pi / tex.period * np.einsum("nc,c->n", pts, tex.dir_b))
+        pat = 0.5 + 0.5 * np.tanh(1.8 * sa)
+    col = tex.base * (1.0 - pat[:, None]) + tex.accent * pat[:, None]
+    bright = 0.7 + 0.5 * (fbm(scene.noise_grid, pts, tex.noise_freq, tex.noise_offset) - 0.5)
+    light = 0.85 + 0.15 * np.clip(np.einsum("nc,c->n", normals, _LIGHT), -1.0, 1.0)
+    return np.clip(col * (bright * light)[:, None], 0.0, 1.0)
+
+
+# ---------------------------------------------------------------- layout
+
+# Each wall: (origin on the floor at the wall's middle, along-wall axis, inward normal, length).
+_WALLS = (
+    ((0.0, -ROOM_HALF_Y), (1.0, 0.0), (0.0, 1.0), 2 * ROOM_HALF_X),
+    ((ROOM_HALF_X, 0.0), (0.0, 1.0), (-1.0, 0.0), 2 * ROOM_HALF_Y),
+    ((0.0, ROOM_HALF_Y), (-1.0, 0.0), (0.0, -1.0), 2 * ROOM_HALF_X),
+    ((-ROOM_HALF_X, 0.0), (0.0, -1.0), (1.0, 0.0), 2 * ROOM_HALF_Y),
+)
+
+
+def _wall_box(wall: int, a0, a1, d0, d1, z0, z1):
+    """World box of the wall-local block: along-wall [a0, a1], distance from the wall [d0, d1]
+    (plus the gap), height [z0, z1]. Returns (lo, hi)."""
+    corners = [_wall_point(wall, a, d) for a in (a0, a1) for d in (d0, d1)]
+    lo2, hi2 = np.min(corners, axis=0), np.max(corners, axis=0)
+    return np.array([lo2[0], lo2[1], z0]), np.array([hi2[0], hi2[1], z1])
+
+
+def _wall_point(wall: int, a: float, d: float) -> np.ndarray:
+    o, t, n, _ = _WALLS[wall]
+    return np.asarray(o) + a * np.asarray(t) + (d + WALL_GAP) * np.asarray(n)
+
+
+def _room(rng: np.random.Generator) -> list[SceneObject]:
+    """Floor (planks), four walls (wallpaper) and ceiling, each its own object, facing inwards."""
+    lo, hi = (-ROOM_HALF_X, -ROOM_HALF_Y, 0.0), (ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT)
+    names = ("wall_-x", "wall_+x", "wall_-y", "wall_+y", "floor", "ceiling")
+    out = []
+    for name, (v, t) in zip(names, _box_faces(lo, hi, inward=True)):
+        if name == "floor":
+            wood = _colour(rng, (0.4, 0.6), (0.45, 0.65))
+            tex = _texture(rng, "stripes", wood, wood * 0.6, 0.18)  # planks
+        elif name == "ceiling":
+            tex = _texture(rng, "noise", _colour(rng, (0.05, 0.2), (0.75, 0.9)), None, 0.5)
+        else:
+            kind = ("checker", "stripes")[rng.integers(2)]
+            tex = _texture(rng, kind, _colour(rng, (0.15, 0.45), (0.6, 0.9)), None,
+                           rng.uniform(0.25, 0.5))
+        out.append(SceneObject(name, v, t, tex))
+    return out
+
+
+def _obj(rng, name, mesh, **tex) -> SceneObject:
+    return SceneObject(name, mesh[0], mesh[1], _texture(rng, **tex))
+
+
+def _sofa(rng, wall):
+    length = rng.uniform(1.8, 2.2)
+    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
+    h = length / 2
+    parts = [_box(*_wall_box(wall, a - h, a + h, 0.0, 0.85, 0.0, 0.42)),
+             _box(*_wall_box(wall, a - h, a + h, 0.0, 0.22, 0.42, 0.85)),
+             _box(*_wall_box(wall, a - h, a - h + 0.18, 0.22, 0.85, 0.42, 0.62)),
+             _box(*_wall_box(wall, a + h - 0.18, a + h, 0.22, 0.85, 0.42, 0.62))]
+    cushion = _sphere((*_wall_point(wall, a + 0.3 * h, 0.4), 0.58), 0.14)
+    painting = _box(*_wall_box(wall, a - 0.5, a + 0.5, -WALL_GAP, 0.0, 1.3, 1.95))
+    return [_obj(rng, "sofa", _merge(parts)), _obj(rng, "cushion", cushion),
+            _obj(rng, "painting", painting, kind="checker")]
+
+
+def _shelf(rng, wall):
+    width, height, depth = rng.uniform(0.9, 1.3), rng.uniform(1.6, 2.0), 0.35
+    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - width / 2)
+    a0, a1 = a - width / 2, a + width / 2
+    levels = np.linspace(0.0, height - 0.03, 5)
+    parts = [_box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
+             _box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
+             _box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height))]
+    parts += [_box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels]
+    out = [_obj(rng, "shelf", _merge(parts))]
+    for level, z in enumerate(levels[:-1]):
+        x = a0 + 0.05 + rng.uniform(0.0, 0.1)
+        while x < a1 - 0.2:
+            w, bh, bd = rng.uniform(0.04, 0.12), rng.uniform(0.15, 0.3), rng.uniform(0.18, 0.28)
+            book = _box(*_wall_box(wall, x, x + w, 0.03, 0.03 + bd, z + 0.03, z + 0.03 + bh))
+            out.append(_obj(rng, f"book_{level}", book, kind="stripes"))
+            x += w + rng.uniform(0.0, 0.15)
+    return out
+
+
+def _table(rng, wall):
+    length, depth = rng.uniform(1.2, 1.6), 0.8
+    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
+    a0, a1 = a - length / 2, a + length / 2
+    parts = [_box(*_wall_box(wall, a0, a1, 0.0, depth, 0.72, 0.76), skip_bottom=False)]
+    for la in (a0 + 0.05, a1 - 0.1):
+        for ld in (0.05, depth - 0.1):
+            parts.append(_box(*_wall_box(wall, la, la + 0.05, ld, ld + 0.05, 0.0, 0.72)))
+    vase_xy = _wall_point(wall, a + rng.uniform(-0.3, 0.3) * length, 0.3)
+    ball_xy = _wall_point(wall, a - 0.3 * length, 0.45)
+    return [_obj(rng, "table", _merge(parts)),
+            _obj(rng, "vase", _cylinder(vase_xy, 0.76, 0.07, 0.25)),
+            _obj(rng, "table_ball", _sphere((*ball_xy, 0.76 + 0.1), 0.1))]
+
+
+def _cabinet(rng, wall):
+    length, height = rng.uniform(0.9, 1.2), rng.uniform(0.8, 1.0)
+    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
+    body = _box(*_wall_box(wall, a - length / 2, a + length / 2, 0.0, 0.45, 0.0, height))
+    painting = _box(*_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4, height + 1.0))
+    lamp_xy = _wall_point(wall, a + 0.25 * length, 0.2)
+    return [_obj(rng, "cabinet", body), _obj(rng, "painting", painting, kind="stripes"),
+            _obj(rng, "jar", _cylinder(lamp_xy, height, 0.09, 0.3)),
+            _obj(rng, "globe", _sphere((*_wall_point(wall, a - 0.25 * length, 0.2), height + 0.12), 0.12))]
+
+
+def _corner_items(rng) -> list[SceneObject]:
+    """A floor lamp, a plant, a bin and stacked boxes in the four corners, in a seeded order."""
+    corners = [np.array([sx * (ROOM_HALF_X - 0.35), sy * (ROOM_HALF_Y - 0.35), 0.0])
+               for sx in (-1, 1) for sy in (-1, 1)]
+    c = [corners[i] for i in rng.permutation(4)]
+    return [
+        _obj(rng, "lamp_base", _cylinder(c[0], 0.0, 0.18, 0.04)),
+        _obj(rng, "lamp_pole", _cylinder(c[0], 0.04, 0.02, 1.45)),
+        _obj(rng, "lamp_shade", _cylinder(c[0], 1.45, 0.2, 0.3), kind="stripes"),
+        _obj(rng, "pot", _cylinder(c[1], 0.0, 0.16, 0.4)),
+        _obj(rng, "plant", _sphere(c[1] + np.array([0.0, 0.0, 0.7]), 0.3), kind="noise"),
+        _obj(rng, "bin", _cylinder(c[2], 0.0, 0.15, 0.38), kind="stripes"),
+        _obj(rng, "crate", _box(c[3] + np.array([-0.25, -0.2, 0.0]), c[3] + np.array([0.25, 0.2, 0.45]))),
+        _obj(rng, "crate", _box(c[3] + np.array([-0.18, -0.15, 0.45]), c[3] + np.array([0.18, 0.15, 0.75]))),
+    ]
+
+
+def _centre_items(rng) -> list[SceneObject]:
+    """A low coffee table near the middle (the camera passes above it) and a ball on the floor."""
+    cx, cy = rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15)
+    lo, hi = np.array([cx - 0.45, cy - 0.28]), np.array([cx + 0.45, cy + 0.28])
+    parts = [_box((lo[0], lo[1], 0.38), (hi[0], hi[1], 0.42), skip_bottom=False)]
+    for x in (lo[0] + 0.03, hi[0] - 0.07):
+        for y in (lo[1] + 0.03, hi[1] - 0.07):
+            parts.append(_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
+    ball_xy = (rng.choice([-1, 1]) * rng.uniform(0.9, 1.2), rng.choice([-1, 1]) * rng.uniform(0.55, 0.7))
+    return [_obj(rng, "coffee_table", _merge(parts)),
+            _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15)]
+
+
+def build_scene(seed: int) -> Scene:
+    """The seeded room: surfaces, a sofa, a shelf with books, a table, a cabinet (each against a
+    seeded wall), corner items and a coffee table. Same seed, same scene, bit for bit."""
+    rng = np.random.default_rng([seed, 0])
+    grid = rng.random((NOISE_GRID,) * 3)
+    objects = _room(rng)
+    for item, wall in zip((_sofa, _shelf, _table, _cabinet), rng.permutation(4)):
+        objects += item(rng, int(wall))
+    objects += _corner_items(rng) + _centre_items(rng)
+    return Scene(tuple(objects), grid)
+
+
+def raycaster(scene: Scene) -> o3d.t.geometry.RaycastingScene:
+    """An open3d ray-casting scene whose geometry id k is ``scene.objects[k]``."""
+    rc = o3d.t.geometry.RaycastingScene()
+    for k, obj in enumerate(scene.objects):
+        gid = rc.add_triangles(o3d.core.Tensor(obj.vertices.astype(np.float32)),
+                               o3d.core.Tensor(obj.triangles.astype(np.uint32)))
+        assert gid == k, "geometry ids must follow the object order"
+    return rc
+
+
+def scene_mesh(scene: Scene) -> o3d.geometry.TriangleMesh:
+    """The whole scene as one mesh in world coordinates, with vertex normals and vertex colours
+    computed by :func:`surface_colour` (the same function the renderer uses)."""
+    meshes, colours = [], []
+    for k, obj in enumerate(scene.objects):
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(obj.vertices),
+                                      o3d.utility.Vector3iVector(obj.triangles))
+        m.compute_vertex_normals()
+        colours.append(surface_colour(scene, k, obj.vertices, np.asarray(m.vertex_normals)))
+        meshes.append(m)
+    verts, tris = _merge([(np.asarray(m.vertices), np.asarray(m.triangles)) for m in meshes])
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tris))
+    normals = np.concatenate([np.asarray(m.vertex_normals) for m in meshes])
+    mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(colours))
+    return mesh
