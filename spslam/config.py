@@ -55,8 +55,8 @@ class EncoderConfig:
     """Pixel offset used to estimate normals from the depth image by finite differences."""
     pixel_stride: int = 1
     """Encode every pixel_stride-th pixel per image axis (normals still use the full image).
-    1 encodes every pixel (about 1 s per 640x480 frame on 2 CPU cores); the corner weights
-    min(n / full_weight_points, 1) see the reduced density."""
+    1 encodes every pixel (measured: about 0.7 s per 640x480 frame on 2 CPU cores, 0.2 s at 2);
+    the corner weights min(n / full_weight_points, 1) see the reduced density."""
 
 
 @dataclass(frozen=True)

@@ -51,3 +51,26 @@ def assert_one_line_error(code: int, err: str, *needles: str) -> None:
 def skip_unless(cond: bool, reason: str) -> None:
     if not cond:
         pytest.skip(reason)
+
+
+def kill_cli_when(args, ready, timeout: float = 120.0) -> bool:
+    """Start ``spslam-pipeline ARGS`` in a subprocess and SIGKILL it as soon as ``ready()`` is
+    true. Returns True when it was killed, False when it ended first."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = dict(os.environ, SPSLAM_NO_PROGRESS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline, killed = time.time() + timeout, False
+    while time.time() < deadline and proc.poll() is None:
+        if ready():
+            proc.send_signal(signal.SIGKILL)
+            killed = True
+            break
+        time.sleep(0.005)
+    proc.wait()
+    return killed

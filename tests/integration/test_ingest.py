@@ -1,11 +1,8 @@
 """ingest end to end: round trip, bad input through the CLI, kill-and-rerun, status."""
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -14,7 +11,7 @@ import pytest
 
 from pipeline.mcap_io import ScanReader
 from pipeline.workspace import Workspace
-from tests.helpers import assert_one_line_error, run_cli, tiny_scene
+from tests.helpers import assert_one_line_error, kill_cli_when, run_cli, tiny_scene
 
 
 def _manifest_status(ws: Path, stage="ingest"):
@@ -204,20 +201,13 @@ def _long_scene(tmp_path: Path, n: int) -> Path:
 def test_killed_ingest_reruns_to_a_complete_mcap(tmp_path, capsys):
     scene = _long_scene(tmp_path, 400)
     ws = tmp_path / "ws"
-    env = dict(os.environ, SPSLAM_NO_PROGRESS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "ingest", str(scene), str(ws),
-                             "--set", "ingest.compression=none"], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 60
-    killed = False
-    while time.time() < deadline and proc.poll() is None:
+
+    def partly_written():
         parts = list(ws.glob(".tmp-ingest-*/scan.mcap"))
-        if parts and parts[0].stat().st_size > 2_000_000:
-            proc.send_signal(signal.SIGKILL)
-            killed = True
-            break
-        time.sleep(0.005)
-    proc.wait()
+        return bool(parts) and parts[0].stat().st_size > 2_000_000
+
+    killed = kill_cli_when(["ingest", scene, ws, "--set", "ingest.compression=none"],
+                           partly_written, timeout=60)
     assert killed, "ingest finished before it could be killed; make the scene longer"
     assert _manifest_status(ws) == "running"
     assert not (ws / "ingest" / "scan.mcap").exists()

@@ -1,11 +1,6 @@
 """The slam stage: outputs, a killed run resumes to the same numbers, bad checkpoints."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +9,7 @@ import torch
 from pipeline.checkpoints import list_checkpoints
 from pipeline.mcap_io import ScanReader
 from pipeline.trajectory import read_tum
-from tests.helpers import assert_one_line_error, run_cli, tiny_scene
+from tests.helpers import assert_one_line_error, kill_cli_when, run_cli, tiny_scene
 
 FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
         "--set", "tracking.pixels=128", "--set", "mapping.pixels=256",
@@ -60,18 +55,11 @@ def test_killed_slam_resumes_to_identical_result(tmp_path, capsys):
     code, _, err = run_cli(capsys, "slam", ws_a, *FAST)
     assert code == 0, err
     _, ws_b = _ingested(tmp_path, capsys, "ws_b")
-    env = dict(os.environ, SPSLAM_NO_PROGRESS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "slam", str(ws_b), *FAST],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline, killed = time.time() + 300, False
-    while time.time() < deadline and proc.poll() is None:
-        ck = [p for p in (ws_b / "checkpoints" / "slam").rglob("ckpt-*.pt.sha256")]
-        if any("00000004" in p.name for p in ck):
-            proc.send_signal(signal.SIGKILL)
-            killed = True
-            break
-        time.sleep(0.01)
-    proc.wait()
+
+    def fourth_checkpoint_written():
+        return any((ws_b / "checkpoints" / "slam").rglob("ckpt-00000004.pt.sha256"))
+
+    killed = kill_cli_when(["slam", ws_b, *FAST], fourth_checkpoint_written, timeout=300)
     assert killed, "slam finished before it could be killed"
     assert json.loads((ws_b / "manifest.json").read_text())["stages"]["slam"]["status"] == "running"
     code, out, err = run_cli(capsys, "slam", ws_b, *FAST)

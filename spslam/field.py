@@ -1,0 +1,153 @@
+"""The scene field: sparse volume + tri-plane + two shallow decoders -> (tsdf, rgb).
+
+- Geometry: ``t = tanh(F_g([TriLerp(p, V_g), p]))``, the input being the 8-dim interpolated
+  embedding concatenated with the world xyz. ``t`` in [-1, 1] is the TSDF normalised by the
+  truncation tr (metric SDF = t * tr), positive in front of the surface (free space).
+- Colour: ``c = sigmoid(F_c(f_xy + f_xz + f_yz))`` in [0, 1].
+- Points outside the allocated voxels are invalid: ``t = 1`` (free space), with no gradient; their
+  colour is still decoded (the tri-plane covers free space).
+
+All randomness is seeded from ``cfg.seed`` through CPU generators: the same numbers on every
+device. ``state_dict()`` holds plain tensors of any size (the volume and planes grow);
+``load_state_dict`` accepts them into a freshly built field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .config import Config, MappingConfig
+from .encoder import PointEncoder, encode_frame, seeded_init_
+from .geometry import depth_to_camera_points, normals_from_depth, pose_to_rt
+from .triplane import Triplane
+from .volume import SparseVolume, dilate_keys, unpack_keys
+
+__all__ = ["SceneField", "IntegrateStats", "mlp"]
+
+
+def mlp(n_in: int, hidden: int, layers: int, n_out: int) -> nn.Sequential:
+    """``layers`` hidden Linear+ReLU layers of width ``hidden``, then a Linear to ``n_out``."""
+    mods: list[nn.Module] = []
+    for k in range(layers):
+        mods += [nn.Linear(n_in if k == 0 else hidden, hidden), nn.ReLU()]
+    mods.append(nn.Linear(hidden if layers else n_in, n_out))
+    return nn.Sequential(*mods)
+
+
+@dataclass
+class IntegrateStats:
+    """What one :meth:`SceneField.integrate` call changed."""
+    points: int
+    """Points encoded."""
+    corners_encoded: int
+    """Distinct corners the frame's points reached (fused or inserted)."""
+    corners_new: int
+    """Corners appended to the volume (encoded plus dilation); volume rows before stay put."""
+    plane_remap: Tensor | None
+    """``old_to_new`` rows of the tri-plane features when the planes grew, else None."""
+
+
+class SceneField(nn.Module):
+    """V_g + Omega + F_g + F_c.
+
+    ``forward(points (N, 3)) -> (tsdf (N,), rgb (N, 3), valid (N,))``.
+    """
+
+    def __init__(self, cfg: Config, device: torch.device | str | None = None,
+                 dtype: torch.dtype = torch.float32):
+        super().__init__()
+        self.cfg = cfg
+        device = torch.device(cfg.device if device is None else device)
+        v, tp, dec = cfg.volume, cfg.triplane, cfg.decoder
+        self.volume = SparseVolume(v.voxel_size, v.embed_dim, device, dtype)
+        self.triplane = Triplane(tp.cell, tp.feat_dim, tp.init_std, cfg.seed + 2, device, dtype)
+        self.geo_decoder = seeded_init_(mlp(v.embed_dim + 3, dec.hidden, dec.layers, 1), cfg.seed)
+        self.color_decoder = seeded_init_(mlp(tp.feat_dim, dec.hidden, dec.layers, 3), cfg.seed + 1)
+        self.geo_decoder.to(device, dtype)
+        self.color_decoder.to(device, dtype)
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Decode points.
+
+        Args:
+            points: (N, 3) world coordinates.
+        Returns:
+            tsdf (N,) normalised in [-1, 1] (1 where invalid), rgb (N, 3) in [0, 1],
+            valid (N,) bool: inside allocated voxels.
+        """
+        if points.ndim != 2 or points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+        emb, valid = self.volume.query(points)
+        xyz = points.to(emb)
+        xyz = torch.where(valid[:, None], xyz, torch.zeros_like(xyz))  # no NaN/inf into F_g
+        t = torch.tanh(self.geo_decoder(torch.cat([emb, xyz], dim=-1))[:, 0])
+        tsdf = torch.where(valid, t, torch.ones_like(t))
+        rgb = torch.sigmoid(self.color_decoder(self.triplane.query(points)))
+        return tsdf, rgb, valid
+
+    @torch.no_grad()
+    def integrate(self, depth: Tensor, K: Tensor, T: Tensor, encoder: PointEncoder,
+                  cfg: Config | None = None) -> IntegrateStats:
+        """Encode a depth frame and fuse it into the volume; grow the tri-plane to cover it.
+
+        Back-projects the valid pixels (``cfg.volume.min_depth < D <= max_depth``), estimates
+        camera-frame normals (radius ``cfg.encoder.normal_radius_px``), keeps every
+        ``pixel_stride``-th pixel with a valid normal, encodes in the world frame, fuses
+        (``cfg.volume.fusion``), allocates the dilation band (``band_voxels``) and grows the
+        planes (with ``cfg.triplane.grow_margin``) when the new band leaves their box.
+
+        Args:
+            depth: (H, W) metres; K: (3, 3); T: camera-to-world (4, 4) or (7,).
+            cfg: defaults to the field's config.
+        """
+        cfg = self.cfg if cfg is None else cfg
+        dev = self.volume.keys.device
+        depth = depth.to(dev, torch.float32)
+        pts, valid = depth_to_camera_points(depth, K.to(dev), cfg.volume.min_depth,
+                                            cfg.volume.max_depth)
+        nrm = normals_from_depth(pts, cfg.encoder.normal_radius_px, valid)
+        keep = valid & (nrm.abs().sum(-1) > 0)
+        s = max(int(cfg.encoder.pixel_stride), 1)
+        if s > 1:
+            sub = torch.zeros_like(keep)
+            sub[::s, ::s] = True
+            keep &= sub
+        R, t = pose_to_rt(T.to(dev, torch.float32))
+        p_w = pts[keep] @ R.transpose(0, 1) + t
+        n_w = nrm[keep] @ R.transpose(0, 1)
+        keys, codes, weights = encode_frame(p_w, n_w, cfg.volume.voxel_size, encoder,
+                                            cfg.encoder.full_weight_points)
+        n_new = self.volume.fuse(keys, codes, weights, fusion=cfg.volume.fusion)
+        remap = None
+        if keys.numel():
+            band = dilate_keys(keys, cfg.volume.band_voxels)
+            n_new += self.volume.allocate(band)
+            ijk = unpack_keys(band).to(torch.float64) * cfg.volume.voxel_size
+            bmin, bmax = ijk.min(0).values, ijk.max(0).values
+            if not self.triplane.covers(bmin, bmax):
+                m = cfg.triplane.grow_margin
+                remap = self.triplane.ensure_covers(bmin - m, bmax + m)
+        return IntegrateStats(int(p_w.shape[0]), int(keys.numel()), n_new, remap)
+
+    def param_groups(self, cfg: MappingConfig | None = None) -> list[dict]:
+        """Optimiser parameter groups: embeddings, planes, decoders, with the mapping learning
+        rates. The volume and plane parameters are replaced when they grow: rebuild the
+        optimiser (or swap the tensors in its groups) after an :meth:`integrate` that grew them."""
+        cfg = self.cfg.mapping if cfg is None else cfg
+        decoders = list(self.geo_decoder.parameters()) + list(self.color_decoder.parameters())
+        return [
+            {"name": "embeddings", "params": [self.volume.embeddings], "lr": cfg.lr_embed},
+            {"name": "planes", "params": [self.triplane.features], "lr": cfg.lr_plane},
+            {"name": "decoders", "params": decoders, "lr": cfg.lr_decoder},
+        ]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the scene model: volume, planes and decoders."""
+        dec = sum(p.numel() * p.element_size() for p in
+                  list(self.geo_decoder.parameters()) + list(self.color_decoder.parameters()))
+        return self.volume.nbytes + self.triplane.nbytes + dec
+

@@ -1,0 +1,291 @@
+"""The global sparse volume V_g: trainable 8-dim embeddings at voxel corners near surfaces.
+
+Conventions:
+
+- **Grid.** Corner ``(i, j, k)`` (int64) sits at world position ``(i, j, k) * voxel_size``. Voxel
+  ``(i, j, k)`` spans ``[i, i + 1) * voxel_size`` per axis; its 8 corners are ``(i, j, k) +
+  CORNER_OFFSETS`` and its centre is ``(i + 0.5, j + 0.5, k + 0.5) * voxel_size``.
+- **Keys.** A corner's key packs its coordinates into 63 bits, 21 bits per axis with an offset of
+  2**20 (:func:`pack_coords`): about +-42 km at 4 cm voxels, no scene bounds to configure. Sorting
+  keys sorts corners lexicographically by (i, j, k).
+- **Rows are append-only.** Corner storage (``keys``, ``embeddings``, ``weights``) grows by
+  appending; a row keeps its index forever. Growth replaces the ``embeddings`` parameter with a
+  longer one, so an optimiser must be rebuilt or have its state padded with zero rows. A sorted
+  copy of the keys (``torch.searchsorted``) is the lookup index.
+- **Allocation** happens only near observed surfaces: the corners that points encode into
+  (:meth:`SparseVolume.fuse`) plus a dilation of them by a few voxels (:func:`dilate_keys`,
+  :meth:`SparseVolume.allocate`), so that ray samples within the truncation band find all 8
+  corners of their voxel. Dilation-only corners start with a zero embedding and zero weight; the
+  first encoded code to reach such a corner replaces its value (fusion with weight 0).
+- **Query.** Trilinear interpolation of the 8 corner embeddings; a point whose voxel misses any
+  corner is invalid (free space) and gets zeros. Differentiable w.r.t. the embeddings and the
+  point coordinates (used through ``F.embedding_bag`` with per-sample weights, deterministic on
+  the CPU).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["CORNER_OFFSETS", "pack_coords", "unpack_keys", "dilate_keys", "point_voxels",
+           "SparseVolume"]
+
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+CORNER_OFFSETS = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)],
+                              dtype=torch.int64)
+"""(8, 3) int64 offsets from a voxel's index to its corners, in (a, b, c) lexicographic order."""
+
+
+def pack_coords(ijk: Tensor, check: bool = True) -> Tensor:
+    """Keys (...,) int64 of integer corner coordinates ijk (..., 3).
+
+    Raises when a coordinate is out of range, unless ``check`` is False (callers that already
+    bounded the coordinates; this avoids a device synchronisation)."""
+    if ijk.shape[-1] != 3:
+        raise ValueError(f"ijk must have shape (..., 3), got {tuple(ijk.shape)}")
+    ijk = ijk.long() + _OFFSET
+    if check and ijk.numel() and (ijk.min() < 0 or ijk.max() > _MASK):
+        raise ValueError(f"corner coordinates out of range +-{_OFFSET}")
+    return (ijk[..., 0] << (2 * _BITS)) | (ijk[..., 1] << _BITS) | ijk[..., 2]
+
+
+def unpack_keys(keys: Tensor) -> Tensor:
+    """Integer corner coordinates (..., 3) int64 of keys (...,); inverse of :func:`pack_coords`."""
+    keys = keys.long()
+    return torch.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK],
+                       dim=-1) - _OFFSET
+
+
+def point_voxels(points: Tensor, voxel_size: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Enclosing voxel of each point.
+
+    Args:
+        points: (N, 3) world coordinates.
+    Returns:
+        base (N, 3) int64 voxel index, frac (N, 3) position inside the voxel in [0, 1) (keeps the
+        gradient w.r.t. the points), finite (N,) bool. Non-finite or out-of-range points get
+        base 0 and finite False.
+    """
+    if points.ndim != 2 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+    g = points / voxel_size
+    finite = torch.isfinite(g).all(-1) & (g.abs() < _OFFSET - 2).all(-1)
+    g = torch.where(finite[:, None], g, torch.zeros_like(g))
+    base = torch.floor(g.detach())
+    return base.long(), g - base, finite
+
+
+def dilate_keys(keys: Tensor, radius: int) -> Tensor:
+    """Sorted unique keys of all corners within ``radius`` (per axis, a cube) of the given ones.
+
+    Separable: dilate along x, then y, then z, deduplicating in between.
+    """
+    keys = torch.unique(keys.long())
+    if radius <= 0 or keys.numel() == 0:
+        return keys
+    steps = torch.arange(-radius, radius + 1, device=keys.device)
+    for axis in range(3):
+        ijk = unpack_keys(keys)[:, None, :].repeat(1, steps.numel(), 1)
+        ijk[..., axis] += steps
+        keys = torch.unique(pack_coords(ijk.reshape(-1, 3)))
+    return keys
+
+
+class SparseVolume(nn.Module):
+    """Sparse corner embeddings with weights; see the module docstring for the conventions.
+
+    State (all in ``state_dict()``, plain tensors): ``keys`` (K,) int64 in row order,
+    ``embeddings`` (K, D) parameter, ``weights`` (K,) fusion weights.
+    """
+
+    def __init__(self, voxel_size: float = 0.04, embed_dim: int = 8,
+                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+        super().__init__()
+        self.voxel_size = float(voxel_size)
+        self.embed_dim = int(embed_dim)
+        self.register_buffer("keys", torch.zeros(0, dtype=torch.int64, device=device))
+        self.register_buffer("weights", torch.zeros(0, dtype=dtype, device=device))
+        self.embeddings = nn.Parameter(torch.zeros(0, embed_dim, dtype=dtype, device=device))
+        self.register_buffer("_sorted_keys", self.keys.clone(), persistent=False)
+        self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
+        self._voxel_count = 0  # complete voxels among those touched before self._pending
+        self._pending: list[Tensor] = []  # keys appended since the count was last updated
+
+    # ----------------------------------------------------------------- lookup
+    @property
+    def num_corners(self) -> int:
+        """K, the allocated corners."""
+        return int(self.keys.numel())
+
+    def lookup(self, keys: Tensor) -> tuple[Tensor, Tensor]:
+        """Rows of keys (any shape): rows (same shape) int64 (0 where missing), found bool."""
+        sk = self._sorted_keys
+        if sk.numel() == 0:
+            return torch.zeros_like(keys), torch.zeros_like(keys, dtype=torch.bool)
+        pos = torch.searchsorted(sk, keys.contiguous()).clamp_max(sk.numel() - 1)
+        found = sk[pos] == keys
+        rows = torch.where(found, self._sorted_rows[pos], torch.zeros_like(pos))
+        return rows, found
+
+    def _reindex(self) -> None:
+        self._sorted_keys, order = torch.sort(self.keys)
+        self._sorted_rows = order
+
+    # ----------------------------------------------------------------- growth
+    def _append(self, keys: Tensor, codes: Tensor, weights: Tensor) -> None:
+        emb = self.embeddings.detach()
+        self.embeddings = nn.Parameter(torch.cat([emb, codes.to(emb)], dim=0),
+                                       requires_grad=self.embeddings.requires_grad)
+        self.keys = torch.cat([self.keys, keys.long()])
+        self.weights = torch.cat([self.weights, weights.to(self.weights)])
+        self._pending.append(keys.long())
+        self._reindex()
+
+    @torch.no_grad()
+    def fuse(self, keys: Tensor, codes: Tensor, weights: Tensor, fusion: bool = True) -> int:
+        """Fuse one frame's encoded corners V_m (with weights W_m) into V_g.
+
+        Existing corners: ``V_g = (V_g W_g + V_m W_m) / (W_g + W_m)``, ``W_g += W_m`` (unchanged
+        where ``W_g + W_m == 0``); with ``fusion=False`` they are left untouched. New corners are
+        appended with their code and weight.
+
+        Args:
+            keys: (M,) unique int64 corner keys; codes: (M, D); weights: (M,) >= 0.
+        Returns:
+            the number of corners appended.
+        """
+        if keys.ndim != 1 or codes.shape != (keys.shape[0], self.embed_dim) \
+                or weights.shape != keys.shape:
+            raise ValueError(f"fuse expects keys (M,), codes (M, {self.embed_dim}), weights (M,); "
+                             f"got {tuple(keys.shape)}, {tuple(codes.shape)}, "
+                             f"{tuple(weights.shape)}")
+        keys = keys.to(self.keys.device).long()
+        codes = codes.to(self.embeddings).detach()
+        weights = weights.to(self.weights).detach()
+        rows, found = self.lookup(keys)
+        if fusion and bool(found.any()):
+            r, c, w = rows[found], codes[found], weights[found]
+            wg = self.weights[r]
+            total = wg + w
+            vg = self.embeddings.data[r]
+            fused = (vg * wg[:, None] + c * w[:, None]) / total.clamp_min(1e-12)[:, None]
+            self.embeddings.data[r] = torch.where(total[:, None] > 0, fused, vg)
+            self.weights[r] = total
+        new = ~found
+        n_new = int(new.sum())
+        if n_new:
+            self._append(keys[new], codes[new], weights[new])
+        return n_new
+
+    @torch.no_grad()
+    def allocate(self, keys: Tensor) -> int:
+        """Allocate the corners among ``keys`` (any shape, int64) that are missing, with zero
+        embedding and zero weight. Returns the number of corners appended."""
+        keys = torch.unique(keys.to(self.keys.device).long().reshape(-1))
+        _, found = self.lookup(keys)
+        new = keys[~found]
+        if new.numel():
+            self._append(new, torch.zeros(new.numel(), self.embed_dim),
+                         torch.zeros(new.numel()))
+        return int(new.numel())
+
+    # ----------------------------------------------------------------- query
+    def query(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Trilinear interpolation of the corner embeddings.
+
+        Args:
+            points: (N, 3) world coordinates.
+        Returns:
+            feat (N, D) (zeros where invalid), valid (N,) bool: all 8 corners of the point's voxel
+            are allocated (and the point is finite). Never raises for far or non-finite points.
+        """
+        base, frac, finite = point_voxels(points, self.voxel_size)
+        offsets = CORNER_OFFSETS.to(base.device)
+        corner_keys = pack_coords(base[:, None, :] + offsets, check=False)  # (N, 8), bounded
+        rows, found = self.lookup(corner_keys)
+        valid = found.all(dim=1) & finite
+        off = offsets.to(frac.dtype)
+        w = (off * frac[:, None, :] + (1 - off) * (1 - frac[:, None, :])).prod(dim=-1)  # (N, 8)
+        w = w * valid[:, None].to(w.dtype)
+        if self.num_corners == 0 or points.shape[0] == 0:
+            return self.embeddings.new_zeros(points.shape[0], self.embed_dim), valid
+        feat = F.embedding_bag(rows, self.embeddings, per_sample_weights=w.to(self.embeddings),
+                               mode="sum")
+        return feat, valid
+
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Same as :meth:`query`."""
+        return self.query(points)
+
+    # ----------------------------------------------------------------- inspection
+    def voxel_indices(self) -> Tensor:
+        """(V, 3) int64 indices of the complete voxels (all 8 corners allocated), sorted."""
+        if self.num_corners == 0:
+            return torch.zeros(0, 3, dtype=torch.int64, device=self.keys.device)
+        base = unpack_keys(self._sorted_keys)
+        _, found = self.lookup(pack_coords(base[:, None, :] + CORNER_OFFSETS.to(base.device)))
+        return base[found.all(dim=1)]
+
+    def voxel_centres(self) -> Tensor:
+        """(V, 3) world centres of the complete voxels (for meshing)."""
+        return (self.voxel_indices().to(self.weights.dtype) + 0.5) * self.voxel_size
+
+    @property
+    def num_voxels(self) -> int:
+        """Complete voxels: those whose 8 corners are allocated (queries inside them are valid).
+
+        Kept up to date lazily: a voxel completed by a growth has one of the appended corners, so
+        only the voxels around corners appended since the last call are checked."""
+        if self._pending:
+            new = unpack_keys(torch.cat(self._pending).to(self.keys.device))
+            self._pending = []
+            offsets = CORNER_OFFSETS.to(new.device)
+            cand = torch.unique(pack_coords((new[:, None, :] - offsets).reshape(-1, 3)))
+            _, found = self.lookup(pack_coords(unpack_keys(cand)[:, None, :] + offsets))
+            self._voxel_count += int(found.all(dim=1).sum())
+        return self._voxel_count
+
+    def bounds(self) -> tuple[Tensor, Tensor] | None:
+        """World bounding box (bmin (3,), bmax (3,)) of the allocated corners; None when empty."""
+        if self.num_corners == 0:
+            return None
+        ijk = unpack_keys(self.keys).to(self.weights.dtype) * self.voxel_size
+        return ijk.min(dim=0).values, ijk.max(dim=0).values
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored tensors (including the lookup index)."""
+        ts = (self.keys, self.weights, self.embeddings, self._sorted_keys, self._sorted_rows)
+        return sum(t.numel() * t.element_size() for t in ts)
+
+    # ----------------------------------------------------------------- state
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        """Load tensors of any size (the volume's shape is data, not architecture)."""
+        names = ("keys", "weights", "embeddings")
+        for name in names:
+            if prefix + name not in state_dict:
+                missing_keys.append(prefix + name)
+        if any(prefix + n not in state_dict for n in names):
+            return
+        keys = state_dict[prefix + "keys"].to(self.keys.device).long()
+        emb = state_dict[prefix + "embeddings"]
+        wts = state_dict[prefix + "weights"]
+        if emb.shape != (keys.numel(), self.embed_dim) or wts.shape != keys.shape:
+            error_msgs.append(f"{prefix}: inconsistent volume shapes {tuple(keys.shape)}, "
+                              f"{tuple(emb.shape)}, {tuple(wts.shape)}")
+            return
+        self.keys = keys.clone()
+        self.weights = wts.to(self.weights).clone()
+        self.embeddings = nn.Parameter(emb.to(self.embeddings).clone(),
+                                       requires_grad=self.embeddings.requires_grad)
+        self._reindex()
+        self._voxel_count, self._pending = 0, [self.keys]
+        for key in state_dict:
+            if key.startswith(prefix) and key[len(prefix):] not in names:
+                unexpected_keys.append(key)
