@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
-.PHONY: install sysdeps test demo bench bench-ingest clean
+.PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -25,14 +25,21 @@ test:
 	$(BIN)/pytest -q
 
 demo:
-	$(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240
-	$(BIN)/spslam-pipeline ingest demo/scene demo/ws
+	@[ -d demo/scene ] || $(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240
+	$(BIN)/spslam-pipeline ingest demo/scene demo/ws --recipe synthetic
+	$(BIN)/spslam-pipeline slam demo/ws
 	$(BIN)/spslam-pipeline status demo/ws
 
 bench-ingest:
 	$(BIN)/python bench/bench_ingest.py
 
-bench: bench-ingest
+bench-slam:
+	$(BIN)/python bench/bench_slam.py
+
+bench-quick:
+	$(BIN)/python bench/bench_slam.py --quick
+
+bench: bench-ingest bench-slam
 
 clean:
 	rm -rf demo .pytest_cache
