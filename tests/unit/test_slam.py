@@ -1,0 +1,97 @@
+"""The SLAM loop on a tiny generated sequence: strategies, ablations and state round trips."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.recipes import load_recipe
+from spslam.slam import SpSlam
+
+FAST = ["mapping.iters_first=3", "mapping.iters=2", "tracking.iters=2", "tracking.pixels=64",
+        "mapping.pixels=128", "pixeldb.per_frame=300"]
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    import cv2
+
+    from pipeline.synth import SynthOptions, generate
+    from pipeline.trajectory import read_tum
+
+    root = tmp_path_factory.mktemp("slam") / "scene"
+    generate(root, SynthOptions(frames=6, width=48, height=36))
+    _, poses = read_tum(root / "groundtruth.txt")
+    out = []
+    for i, (rgb_p, d_p) in enumerate(zip(sorted((root / "rgb").iterdir()),
+                                         sorted((root / "depth").iterdir()))):
+        rgb = cv2.imread(str(rgb_p))[..., ::-1].copy()
+        depth = cv2.imread(str(d_p), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000
+        out.append((torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(poses[i])))
+    import json
+
+    intr = json.loads((root / "intrinsics.json").read_text())
+    K = torch.tensor([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1.0]])
+    return out, K
+
+
+def _run(frames, K, extra=(), n=None):
+    cfg = load_recipe("synthetic", FAST + list(extra))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        slam = SpSlam(cfg, K, 48, 36)
+    for rgb, depth, gt in frames[:n]:
+        slam.step(rgb, depth, gt)
+    return slam
+
+
+def test_loop_records_every_frame_and_maps_on_schedule(frames):
+    seq, K = frames
+    slam = _run(seq, K)
+    assert slam.num_frames == 6
+    assert torch.allclose(slam.poses_matrix()[0], torch.eye(4))
+    mapped = [s.frame for s in slam.stats if s.map_iters > 0]
+    assert mapped == [0, 5]
+    assert slam.stats[0].map_iters == 3 and slam.stats[5].map_iters == 2
+    assert all(s.track_iters == 2 for s in slam.stats[1:])
+    assert slam.field.volume.num_voxels > 0
+
+
+def test_tracking_disabled_uses_ground_truth(frames):
+    seq, K = frames
+    slam = _run(seq, K, ["tracking.enabled=false"])
+    gt = torch.stack([g for _, _, g in seq]).float()
+    assert torch.allclose(slam.poses_matrix(), gt, atol=1e-5)
+
+
+def test_keyframe_strategy(frames):
+    seq, K = frames
+    slam = _run(seq, K, ["mapping.strategy=keyframe", "mapping.keyframe_every=4"])
+    assert slam.keyframes == [0, 4]
+    assert [s.frame for s in slam.stats if s.map_iters > 0] == [0, 5]
+
+
+def test_fusion_off_only_inserts(frames):
+    seq, K = frames
+    on = _run(seq, K, n=3)
+    off = _run(seq, K, ["volume.fusion=false"], n=3)
+    assert on.field.volume.num_corners == off.field.volume.num_corners
+    assert not torch.equal(on.field.volume.weights, off.field.volume.weights)
+
+
+def test_state_dict_round_trip_continues_identically(frames):
+    seq, K = frames
+    ref = _run(seq, K)
+    part = _run(seq, K, n=3)
+    state = part.state_dict()
+    cfg = load_recipe("synthetic", FAST)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        resumed = SpSlam(cfg, K, 48, 36)
+    resumed.load_state_dict(state)
+    for rgb, depth, gt in seq[3:]:
+        resumed.step(rgb, depth, gt)
+    assert torch.equal(resumed.poses, ref.poses)
+    for k, v in ref.field.state_dict().items():
+        assert torch.equal(resumed.field.state_dict()[k], v), k
