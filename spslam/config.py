@@ -89,6 +89,9 @@ class RenderConfig:
     """n1: start of the uniform interval as a fraction of the depth."""
     far_factor: float = 1.02
     """n2: end of the uniform interval as a fraction of the depth."""
+    color_min_weight: float = 1e-4
+    """Samples with a compositing weight at or below this skip the colour decoder (their
+    contribution to the rendered colour is negligible); 0 decodes every sample."""
 
 
 @dataclass(frozen=True)

@@ -78,15 +78,27 @@ class SceneField(nn.Module):
             tsdf (N,) normalised in [-1, 1] (1 where invalid), rgb (N, 3) in [0, 1],
             valid (N,) bool: inside allocated voxels.
         """
+        tsdf, valid = self.geometry(points)
+        return tsdf, self.color(points), valid
+
+    def geometry(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Normalised TSDF (N,) (1, without gradient, outside allocated voxels) and valid (N,).
+
+        The decoder runs only on the valid points."""
         if points.ndim != 2 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
         emb, valid = self.volume.query(points)
-        xyz = points.to(emb)
-        xyz = torch.where(valid[:, None], xyz, torch.zeros_like(xyz))  # no NaN/inf into F_g
-        t = torch.tanh(self.geo_decoder(torch.cat([emb, xyz], dim=-1))[:, 0])
-        tsdf = torch.where(valid, t, torch.ones_like(t))
-        rgb = torch.sigmoid(self.color_decoder(self.triplane.query(points)))
-        return tsdf, rgb, valid
+        idx = torch.nonzero(valid).squeeze(1)
+        x = torch.cat([emb.index_select(0, idx), points.to(emb).index_select(0, idx)], dim=-1)
+        t = torch.tanh(self.geo_decoder(x)[:, 0])
+        tsdf = torch.ones(points.shape[0], dtype=emb.dtype, device=emb.device)
+        return tsdf.index_put((idx,), t), valid
+
+    def color(self, points: Tensor) -> Tensor:
+        """RGB (N, 3) in [0, 1] decoded from the summed tri-plane features."""
+        if points.ndim != 2 or points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+        return torch.sigmoid(self.color_decoder(self.triplane.query(points)))
 
     @torch.no_grad()
     def integrate(self, depth: Tensor, K: Tensor, T: Tensor, encoder: PointEncoder,

@@ -14,7 +14,10 @@ Co-SLAM). With ``t`` the decoder's normalised TSDF in [-1, 1] (metric SDF = t * 
    rendered depth, switches there, which matters only for finite-difference checks);
 3. normalise per ray: ``w_i / (sum_j w_j + 1e-8)``.
 
-Then ``C = sum w_i c_i`` and ``D = sum w_i z_i`` (the paper's rendering equation). The losses
+Then ``C = sum w_i c_i`` and ``D = sum w_i z_i`` (the paper's rendering equation). Colour is
+decoded only at samples whose weight exceeds ``render.color_min_weight``, and the skipped weight
+is spread over the decoded samples (``C = sum_kept w_i c_i * sum w / sum_kept w``): free-space
+samples have weights of order 1e-6 and are most of the samples. The losses
 (:mod:`spslam.losses`) compare ``z + t * tr`` with D near the surface and ``t`` with 1 in front of
 it, which is what gives the paper's loss weights (sdf 1000, free-space 20) their meaning.
 """
@@ -112,11 +115,17 @@ def render_rays(field, origins: Tensor, dirs: Tensor, depth: Tensor, cfg: Config
                           tr, generator).to(dirs.dtype)
     pts = origins[:, None, :] + z[..., None] * dirs[:, None, :]
     n, s = z.shape
-    tsdf, rgb, valid = field(pts.reshape(-1, 3))
-    tsdf, rgb, valid = tsdf.reshape(n, s), rgb.reshape(n, s, 3), valid.reshape(n, s)
+    tsdf, valid = field.geometry(pts.reshape(-1, 3))
+    tsdf, valid = tsdf.reshape(n, s), valid.reshape(n, s)
     w = bell_weights(tsdf, z.to(tsdf.dtype), tr)
+    mask = w > r.color_min_weight
+    need = torch.nonzero(mask.reshape(-1)).squeeze(1)
+    rgb = torch.zeros(n * s, 3, dtype=w.dtype, device=w.device)
+    rgb = rgb.index_put((need,), field.color(pts.reshape(-1, 3).index_select(0, need)))
+    w_c = w * mask.to(w.dtype)
+    scale = w.sum(dim=1) / (w_c.sum(dim=1) + 1e-12)
     return {
-        "rgb": (w[..., None] * rgb).sum(dim=1),
+        "rgb": (w_c[..., None] * rgb.reshape(n, s, 3)).sum(dim=1) * scale[:, None],
         "depth": (w * z.to(w.dtype)).sum(dim=1),
         "tsdf": tsdf,
         "z": z,

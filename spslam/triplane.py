@@ -11,8 +11,8 @@ Conventions:
   is row ``offset + i * size[b] + j``. :meth:`Triplane.plane` gives (size[a], size[b], C) views.
 - **Query.** ``f(p) = f_xy(p) + f_xz(p) + f_yz(p)``, each bilinear in its plane. A plane vertex
   outside the box contributes zero (as ``grid_sample``'s zero padding), so points far outside get
-  zeros and never raise. Implemented as one ``F.embedding_bag`` gather with 12 weighted rows per
-  point: differentiable w.r.t. the features and the point coordinates, deterministic on the CPU.
+  zeros and never raise. Implemented with ``F.grid_sample`` (bilinear, zero padding,
+  ``align_corners=True``) on each plane: differentiable w.r.t. the features and the point coordinates, deterministic on the CPU.
 - **Growth** (:meth:`Triplane.ensure_covers`) replaces ``features`` by a larger parameter; new
   cells are N(0, init_std^2) from the tri-plane's own seeded CPU generator (its state is part of
   the state dict, so a resumed run grows identically). It returns ``old_to_new`` row indices, so an
@@ -148,23 +148,18 @@ class Triplane(nn.Module):
         g = points.to(self.features) / self.cell - self.origin.to(self.features)
         finite = torch.isfinite(g).all(-1, keepdim=True)
         g = torch.where(finite, g, torch.full_like(g, -2.0))
-        g = g.clamp(-2.0, max(size) + 1.0)
-        base = torch.floor(g.detach())
-        frac = g - base
-        base = base.long()
-        rows, wts = [], []
+        out = None
         for k, (a, b) in enumerate(PLANES):
-            for da in (0, 1):
-                for db in (0, 1):
-                    i, j = base[:, a] + da, base[:, b] + db
-                    inside = (i >= 0) & (i < size[a]) & (j >= 0) & (j < size[b])
-                    fa = frac[:, a] if da else 1 - frac[:, a]
-                    fb = frac[:, b] if db else 1 - frac[:, b]
-                    idx = off[k] + i.clamp(0, size[a] - 1) * size[b] + j.clamp(0, size[b] - 1)
-                    rows.append(idx)
-                    wts.append(fa * fb * inside.to(fa.dtype))
-        return F.embedding_bag(torch.stack(rows, 1), self.features,
-                               per_sample_weights=torch.stack(wts, 1), mode="sum")
+            plane = self.features[off[k]:off[k + 1]].view(1, size[a], size[b], self.feat_dim)
+            plane = plane.permute(0, 3, 1, 2)  # (1, C, size[a], size[b])
+            # align_corners=True: vertex i of an axis of n vertices sits at -1 + 2 i / (n - 1)
+            x = g[:, b] * (2.0 / max(size[b] - 1, 1)) - 1.0
+            y = g[:, a] * (2.0 / max(size[a] - 1, 1)) - 1.0
+            grid = torch.stack([x, y], dim=-1).view(1, n, 1, 2)
+            f = F.grid_sample(plane, grid, mode="bilinear", padding_mode="zeros",
+                              align_corners=True)  # (1, C, n, 1)
+            out = f if out is None else out + f
+        return out[0, :, :, 0].transpose(0, 1)
 
     def forward(self, points: Tensor) -> Tensor:
         """Same as :meth:`query`."""

@@ -19,15 +19,17 @@ Conventions:
   first encoded code to reach such a corner replaces its value (fusion with weight 0).
 - **Query.** Trilinear interpolation of the 8 corner embeddings; a point whose voxel misses any
   corner is invalid (free space) and gets zeros. Differentiable w.r.t. the embeddings and the
-  point coordinates (used through ``F.embedding_bag`` with per-sample weights, deterministic on
-  the CPU).
+  point coordinates: a voxel table (complete voxels -> their 8 corner rows) gives one lookup per
+  point, and :func:`spslam.gather.weighted_gather` does the weighted sum (deterministic on the
+  CPU).
 """
 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
+
+from .gather import weighted_gather
 
 __all__ = ["CORNER_OFFSETS", "pack_coords", "unpack_keys", "dilate_keys", "point_voxels",
            "SparseVolume"]
@@ -113,6 +115,7 @@ class SparseVolume(nn.Module):
         self.embeddings = nn.Parameter(torch.zeros(0, embed_dim, dtype=dtype, device=device))
         self.register_buffer("_sorted_keys", self.keys.clone(), persistent=False)
         self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
+        self._vox: tuple[Tensor, Tensor] | None = None  # voxel table, see _voxel_table
         self._voxel_count = 0  # complete voxels among those touched before self._pending
         self._pending: list[Tensor] = []  # keys appended since the count was last updated
 
@@ -132,9 +135,14 @@ class SparseVolume(nn.Module):
         rows = torch.where(found, self._sorted_rows[pos], torch.zeros_like(pos))
         return rows, found
 
+    def _apply(self, fn, recurse=True):
+        self._vox = None  # rebuilt on the new device
+        return super()._apply(fn, recurse)
+
     def _reindex(self) -> None:
         self._sorted_keys, order = torch.sort(self.keys)
         self._sorted_rows = order
+        self._vox = None
 
     # ----------------------------------------------------------------- growth
     def _append(self, keys: Tensor, codes: Tensor, weights: Tensor) -> None:
@@ -205,18 +213,33 @@ class SparseVolume(nn.Module):
             are allocated (and the point is finite). Never raises for far or non-finite points.
         """
         base, frac, finite = point_voxels(points, self.voxel_size)
-        offsets = CORNER_OFFSETS.to(base.device)
-        corner_keys = pack_coords(base[:, None, :] + offsets, check=False)  # (N, 8), bounded
-        rows, found = self.lookup(corner_keys)
-        valid = found.all(dim=1) & finite
-        off = offsets.to(frac.dtype)
+        vox_keys, vox_rows = self._voxel_table()
+        if vox_keys.numel() == 0 or points.shape[0] == 0:
+            valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+            return self.embeddings.new_zeros(points.shape[0], self.embed_dim), valid
+        keys = pack_coords(base, check=False)  # bounded by point_voxels
+        pos = torch.searchsorted(vox_keys, keys).clamp_max(vox_keys.numel() - 1)
+        valid = (vox_keys[pos] == keys) & finite
+        rows = vox_rows[pos]  # (N, 8); rows of invalid points get zero weight
+        off = CORNER_OFFSETS.to(base.device, frac.dtype)
         w = (off * frac[:, None, :] + (1 - off) * (1 - frac[:, None, :])).prod(dim=-1)  # (N, 8)
         w = w * valid[:, None].to(w.dtype)
-        if self.num_corners == 0 or points.shape[0] == 0:
-            return self.embeddings.new_zeros(points.shape[0], self.embed_dim), valid
-        feat = F.embedding_bag(rows, self.embeddings, per_sample_weights=w.to(self.embeddings),
-                               mode="sum")
-        return feat, valid
+        return weighted_gather(self.embeddings, rows, w), valid
+
+    def _voxel_table(self) -> tuple[Tensor, Tensor]:
+        """Sorted keys (V,) of the complete voxels and the rows (V, 8) of their corners, built
+        once after each growth (a voxel's key is that of its lowest corner)."""
+        if self._vox is None:
+            if self.num_corners == 0:
+                empty = torch.zeros(0, dtype=torch.int64, device=self.keys.device)
+                self._vox = (empty, empty.view(0, 8))
+            else:
+                base = unpack_keys(self._sorted_keys)
+                corners = pack_coords(base[:, None, :] + CORNER_OFFSETS.to(base.device))
+                rows, found = self.lookup(corners)
+                full = found.all(dim=1)
+                self._vox = (self._sorted_keys[full], rows[full])
+        return self._vox
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """Same as :meth:`query`."""
@@ -225,11 +248,7 @@ class SparseVolume(nn.Module):
     # ----------------------------------------------------------------- inspection
     def voxel_indices(self) -> Tensor:
         """(V, 3) int64 indices of the complete voxels (all 8 corners allocated), sorted."""
-        if self.num_corners == 0:
-            return torch.zeros(0, 3, dtype=torch.int64, device=self.keys.device)
-        base = unpack_keys(self._sorted_keys)
-        _, found = self.lookup(pack_coords(base[:, None, :] + CORNER_OFFSETS.to(base.device)))
-        return base[found.all(dim=1)]
+        return unpack_keys(self._voxel_table()[0])
 
     def voxel_centres(self) -> Tensor:
         """(V, 3) world centres of the complete voxels (for meshing)."""

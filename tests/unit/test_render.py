@@ -22,10 +22,12 @@ class WallField(torch.nn.Module):
         self.d0 = d0
         self.colour = torch.tensor(colour, dtype=torch.float64)
 
-    def forward(self, p):
+    def geometry(self, p):
         t = torch.tanh((self.d0 - p[:, 2]) / TR)
-        rgb = self.colour.to(p).expand(p.shape[0], 3)
-        return t, rgb, torch.ones_like(t, dtype=torch.bool)
+        return t, torch.ones_like(t, dtype=torch.bool)
+
+    def color(self, p):
+        return self.colour.to(p).expand(p.shape[0], 3)
 
 
 def test_sample_counts_bounds_sorted():

@@ -1,0 +1,55 @@
+"""Weighted row gathers: ``out[n] = sum_k w[n, k] * table[rows[n, k]]``.
+
+The interpolation of both the sparse volume (8 corners) and the tri-plane (3 planes x 4 texels)
+is this one operation. Its backward pass scatters with ``index_add_`` in a single pass, instead of
+the sort that ``F.embedding_bag``'s dense backward does on the CPU (which cost about 40 % of a
+mapping iteration there). Deterministic on the CPU.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class _WeightedGather(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, table: Tensor, rows: Tensor, w: Tensor) -> Tensor:
+        n, k = rows.shape
+        flat = rows.reshape(-1)
+        picked = table.index_select(0, flat).view(n, k, -1)
+        ctx.save_for_backward(table, rows, w)
+        return torch.einsum("nkc,nk->nc", picked, w)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        table, rows, w = ctx.saved_tensors
+        n, k = rows.shape
+        flat = rows.reshape(-1)
+        g_table = g_w = None
+        if ctx.needs_input_grad[0]:
+            contrib = (grad[:, None, :] * w[..., None]).reshape(n * k, -1)
+            g_table = torch.zeros_like(table).index_add_(0, flat, contrib)
+        if ctx.needs_input_grad[2]:
+            picked = table.index_select(0, flat).view(n, k, -1)
+            g_w = torch.einsum("nkc,nc->nk", picked, grad)
+        return g_table, None, g_w
+
+
+def weighted_gather(table: Tensor, rows: Tensor, w: Tensor) -> Tensor:
+    """Weighted sum of table rows.
+
+    Args:
+        table: (R, C) values (differentiable).
+        rows: (N, k) int64 row indices into ``table`` (all valid: callers zero the weights of
+            missing entries).
+        w: (N, k) weights (differentiable).
+    Returns:
+        (N, C).
+    """
+    if table.ndim != 2 or rows.ndim != 2 or w.shape != rows.shape:
+        raise ValueError(f"expected table (R, C), rows (N, k), w (N, k); got {tuple(table.shape)}, "
+                         f"{tuple(rows.shape)}, {tuple(w.shape)}")
+    if rows.shape[0] == 0 or table.shape[0] == 0:
+        return table.new_zeros(rows.shape[0], table.shape[1]) + 0 * w.sum()
+    return _WeightedGather.apply(table, rows, w.to(table.dtype))
