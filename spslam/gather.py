@@ -1,7 +1,7 @@
 """Weighted row gathers: ``out[n] = sum_k w[n, k] * table[rows[n, k]]``.
 
-The interpolation of both the sparse volume (8 corners) and the tri-plane (3 planes x 4 texels)
-is this one operation. Its backward pass scatters with ``index_add_`` in a single pass, instead of
+The sparse volume's trilinear interpolation (8 corners per point) is this operation. Its backward
+pass scatters with ``index_add_`` in a single pass, instead of
 the sort that ``F.embedding_bag``'s dense backward does on the CPU (which cost about 40 % of a
 mapping iteration there). Deterministic on the CPU.
 """

@@ -94,3 +94,22 @@ def test_corrupt_newest_checkpoint_falls_back(tmp_path, capsys):
     assert "ckpt-00000006.pt" in out and "skipped" in out
     assert (ws / "slam" / "trajectory.txt").read_text() == ref
     assert list_checkpoints(ck) == [] or not ck.exists()
+
+
+def test_slam_tracks_a_tiny_generated_sequence(tmp_path, capsys):
+    """Paper settings on 20 frames at 160x120: the trajectory must follow the ground truth."""
+    from spslam.metrics import ate
+
+    scene = tiny_scene(tmp_path, frames=20, width=160, height=120, name="scene-track")
+    ws = tmp_path / "ws"
+    code, _, err = run_cli(capsys, "ingest", scene, ws, "--recipe", "synthetic")
+    assert code == 0, err
+    code, _, err = run_cli(capsys, "slam", ws)
+    assert code == 0, err
+    t_est, p_est = read_tum(ws / "slam" / "trajectory.txt")
+    t_gt, p_gt = read_tum(scene / "groundtruth.txt")
+    res = ate(t_est, p_est, t_gt, p_gt)
+    travelled = np.linalg.norm(np.diff(p_gt[:, :3, 3], axis=0), axis=1).sum()
+    assert res.matched == 20
+    assert travelled > 0.1  # the camera really moves
+    assert res.rmse < 0.015, f"ATE {res.rmse * 100:.2f} cm over {travelled * 100:.0f} cm of path"
