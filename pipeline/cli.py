@@ -4,6 +4,7 @@ one stage function; user errors print as one line with exit code 2 (tracebacks w
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import click
@@ -108,6 +109,66 @@ def slam(ws, device, recipe, sets, force) -> None:
 
 
 @cli.command()
+@click.argument("ws", type=click.Path(path_type=Path))
+@click.option("--step", type=float, default=None,
+              help="Marching-cubes grid step in metres (default: the config's, 0.02).")
+@click.option("--cull", type=click.Choice(["frustum", "frustum+depth"]), default=None,
+              help="Culling rule (default: the config's, frustum+depth).")
+@recipe_opt
+@set_opt
+@force_opt
+def mesh(ws, step, cull, recipe, sets, force) -> None:
+    """Extract, cull and clean WS's mesh from the slam stage's scene model."""
+    from pipeline.stages import mesh as stage
+
+    workspace = Workspace(ws)
+    extra = tuple(f"mesh.{k}={v}" for k, v in (("step", step), ("cull", cull)) if v is not None)
+    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
+    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("mesh")))
+    save_config(workspace, cfg)
+
+
+@cli.command("eval")
+@click.argument("ws", required=False, type=click.Path(path_type=Path))
+@click.option("--gt-traj", type=click.Path(path_type=Path), default=None,
+              help="Ground-truth TUM trajectory (default: the poses the workspace's scan carries).")
+@click.option("--gt-mesh", type=click.Path(path_type=Path), default=None,
+              help="Ground-truth mesh in metres (PLY, OBJ, ...).")
+@click.option("--traj", type=click.Path(path_type=Path), default=None,
+              help="External mode: the estimated TUM trajectory of any system.")
+@click.option("--mesh", type=click.Path(path_type=Path), default=None,
+              help="External mode: the reconstructed mesh of any system.")
+@click.option("--out", type=click.Path(path_type=Path), default=None,
+              help="External mode: the output folder (replaced atomically).")
+@click.option("--align", type=click.Choice(["se3", "sim3", "none"]), default=None,
+              help="Trajectory alignment before ATE (default: the config's, normally se3).")
+@recipe_opt
+@set_opt
+@force_opt
+def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) -> None:
+    """Evaluate workspace WS into WS/eval (metrics.json, report.md, report.html, PNG plots), or,
+    with --out DIR, a third-party --traj/--mesh against --gt-traj/--gt-mesh, same protocol."""
+    from pipeline.stages import evaluate as stage
+
+    extra = (f"eval.align={align}",) if align else ()
+    if out is not None:
+        if ws is not None:
+            raise click.UsageError("give either a workspace WS or --out DIR, not both")
+        cfg = load_recipe(recipe or "base", tuple(sets) + extra)
+        stage.run_external(traj, mesh, gt_traj, gt_mesh, out, cfg.eval, log=click.echo)
+        return
+    if ws is None:
+        raise click.UsageError("give a workspace WS, or --out DIR with --traj / --mesh")
+    if traj is not None or mesh is not None:
+        raise click.UsageError("--traj and --mesh belong to the external mode (with --out DIR)")
+    workspace = Workspace(ws)
+    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
+    stage.run(workspace, cfg, gt_traj=gt_traj, gt_mesh=gt_mesh, force=force,
+              log=stage_logger(workspace.log_path("eval")))
+    save_config(workspace, cfg)
+
+
+@cli.command()
 @click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
 def status(ws: Path) -> None:
     """Print the table of stages of workspace WS."""
@@ -119,8 +180,13 @@ def status(ws: Path) -> None:
         click.echo(f"{r['stage']:<8} {r['status']:<12} {r['key']:<13} {wall:>8}  {tail}")
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one-line errors, exit code 2 for user errors."""
+    warnings.formatwarning = _one_line_warning
     try:
         cli.main(args=argv, standalone_mode=False)
     except click.exceptions.Abort:

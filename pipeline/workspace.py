@@ -46,6 +46,18 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "poses_mcap": "poses.mcap",
         "provenance": "provenance.json",
     },
+    "mesh": {
+        "raw": "mesh_raw.ply",
+        "mesh": "mesh.ply",
+        "stats": "mesh_stats.json",
+        "provenance": "provenance.json",
+    },
+    "eval": {
+        "metrics": "metrics.json", "report_md": "report.md", "report_html": "report.html",
+        "gt_trajectory": "gt_trajectory.txt", "plot_trajectory": "trajectory.png",
+        "plot_ate": "ate.png", "plot_tracking": "tracking.png", "plot_mesh": "mesh_accuracy.png",
+        "provenance": "provenance.json",
+    },
 }
 
 MANIFEST_VERSION = 1
@@ -251,7 +263,7 @@ class Workspace:
         try:
             result = body(tmp, key) or {}
             outputs = hash_tree(tmp)
-            _replace_dir(tmp, final)
+            replace_dir(tmp, final)
         except BaseException as e:
             shutil.rmtree(tmp, ignore_errors=True)
             rec.update(status="failed", error=f"{type(e).__name__}: {e}", ended=_now())
@@ -310,7 +322,7 @@ def _is_current(rec: dict | None, key: str, final: Path) -> bool:
     return all((final / rel).is_file() for rel in rec.get("outputs", {}))
 
 
-def _replace_dir(tmp: Path, final: Path) -> None:
+def replace_dir(tmp: Path, final: Path) -> None:
     """Move ``tmp`` to ``final``, replacing an older ``final`` as atomically as a folder allows."""
     if final.exists():
         old = final.with_name(f".old-{final.name}-{os.getpid()}")

@@ -196,6 +196,62 @@ class IngestConfig:
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    max_time_diff: float = 0.02
+    """Maximum timestamp difference (s) when associating estimated and ground-truth poses."""
+    align: str = "se3"
+    """Trajectory alignment before ATE: se3 (rigid, no scale), sim3 (with scale) or none."""
+    rpe_delta: float = 1
+    """RPE pair distance, in rpe_unit."""
+    rpe_unit: str = "frames"
+    """Unit of rpe_delta: frames or seconds."""
+    recon_points: int = 100000
+    """Points sampled (seeded) on each mesh for accuracy / completion."""
+    threshold: float = 0.05
+    """Distance (m) under which a sampled point counts as matched (precision, recall, F1)."""
+    cull_gt: bool = True
+    """Cull the ground-truth mesh to what the ground-truth cameras saw (frustum + depth test);
+    applies only where cameras and depth are known (workspace mode)."""
+    cull_tolerance: float = 0.03
+    """Occlusion tolerance (m) of the culling depth test."""
+    mesh_align: str = "first_pose"
+    """How the predicted mesh is brought into the ground-truth world before the reconstruction
+    metrics, when both trajectories are given: first_pose (T_gt @ T_est^-1 of the first matched
+    frame: the estimate's world anchored at its start; robust for short or straight paths),
+    trajectory (the ATE alignment, position-only: ill-posed for short or straight paths) or none."""
+    heldout_every: int = 10
+    """Rendering metrics on every heldout_every-th frame (indices k-1, 2k-1, ...)."""
+    render_stride: int = 4
+    """Render every render_stride-th pixel per image axis of a held-out frame."""
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    step: float = 0.02
+    """Marching-cubes grid step in metres (the surface is extracted on a global grid of this
+    spacing, over the allocated voxels only)."""
+    block_voxels: int = 16
+    """Marching cubes runs block by block, a block spanning about this many voxels per axis, so
+    memory stays bounded for large scenes."""
+    cull: str = "frustum+depth"
+    """Culling rule: 'frustum' keeps faces inside some estimated camera's frustum; 'frustum+depth'
+    also removes faces behind every camera's observed depth by more than ``tolerance``."""
+    tolerance: float = 0.03
+    """Depth-test tolerance of the 'frustum+depth' rule, metres. The same as the evaluation's
+    ground-truth culling (eval.cull_tolerance): with 0.05 more grazing-angle faces survive than
+    in the culled ground truth, which cost about 5 points of precision on a generated scene."""
+    frame_stride: int = 1
+    """Cull against every frame_stride-th camera (and depth frame)."""
+    min_component_faces: int = 50
+    """Clean-up removes connected components with fewer faces than this (0 keeps all)."""
+    min_component_diameter: float = 0.0
+    """Clean-up removes connected components whose bounding-box diagonal is below this, metres
+    (0 keeps all)."""
+    decimate_to: int = 0
+    """Quadric edge-collapse decimation to this many faces; 0 disables it."""
+
+
+@dataclass(frozen=True)
 class Config:
     seed: int = 0
     """One seed drives every random choice."""
@@ -212,6 +268,8 @@ class Config:
     pixeldb: PixelDBConfig = field(default_factory=PixelDBConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:

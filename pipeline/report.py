@@ -1,0 +1,275 @@
+"""Evaluation plots (PNG, matplotlib Agg) and the human-readable report (Markdown + one HTML file).
+
+Every plot has labelled axes with units and a legend. Positions are metres in the ground-truth
+world frame (the estimate already aligned onto it); times are seconds from the first matched
+ground-truth stamp. ``report.html`` is self-contained: the PNGs are embedded as base64 data URIs
+and the CSS is inline, so the file can be mailed or archived on its own.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pipeline.workspace import ARTIFACTS  # noqa: E402
+
+__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors", "write_report",
+           "metric_rows", "write_outputs", "headline"]
+
+_AXES = "xyz"
+_DPI = 110
+
+
+def _view_axes(xyz: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(top, side) pairs of axis indices: top = the two axes of largest extent, side = the
+    largest against the smallest."""
+    order = np.argsort(-np.ptp(xyz, axis=0), kind="stable")
+    return (int(order[0]), int(order[1])), (int(order[0]), int(order[2]))
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    fig.tight_layout()
+    fig.savefig(path, dpi=_DPI)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectory(path: Path, est_xyz, gt_xyz, title: str = "Trajectory") -> Path:
+    """Top and side views of the aligned estimate against the ground truth.
+
+    Args:
+        est_xyz: (K, 3) aligned estimated positions, metres; gt_xyz: (K, 3) matched ground truth.
+    """
+    est, gt = np.asarray(est_xyz, float), np.asarray(gt_xyz, float)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
+    for ax, (a, b), name in zip(axes, _view_axes(gt), ("top view", "side view")):
+        ax.plot(gt[:, a], gt[:, b], "-", color="0.3", lw=1.6, label="ground truth")
+        ax.plot(est[:, a], est[:, b], "-", color="tab:red", lw=1.2, label="estimate (aligned)")
+        ax.plot(gt[:1, a], gt[:1, b], "o", color="tab:green", ms=5, label="start")
+        ax.set_xlabel(f"{_AXES[a]} [m]")
+        ax.set_ylabel(f"{_AXES[b]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"{title}: {name} ({_AXES[a]}-{_AXES[b]})")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_ate(path: Path, t, errors_m, rmse_m: float) -> Path:
+    """Absolute trajectory error over time: (K,) seconds and (K,) errors in metres."""
+    t, e = np.asarray(t, float), 100.0 * np.asarray(errors_m, float)
+    fig, ax = plt.subplots(figsize=(10, 3.4))
+    ax.plot(t - t[0], e, color="tab:blue", lw=1.0, label="ATE per frame")
+    ax.axhline(100.0 * rmse_m, color="tab:red", ls="--", lw=1.0,
+               label=f"RMSE {100.0 * rmse_m:.2f} cm")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("translation error [cm]")
+    ax.set_title("Absolute trajectory error over time")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_tracking(path: Path, rows: Sequence[dict]) -> Path:
+    """Per-frame tracking loss and tracking / mapping time, from the slam stage's ``frames.csv``
+    rows (``frame``, ``track_loss``, ``track_ms``, ``map_ms``)."""
+    f = np.array([float(r["frame"]) for r in rows])
+    loss = np.array([float(r["track_loss"]) for r in rows])
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(10, 5.2), sharex=True)
+    ok = np.isfinite(loss)
+    ax0.plot(f[ok], loss[ok], ".-", color="tab:purple", lw=1.0, label="final tracking loss")
+    ax0.set_ylabel("loss [1]")
+    ax0.set_title("Per-frame tracking")
+    if ok.any() and np.all(loss[ok] > 0) and loss[ok].max() > 10 * loss[ok].min():
+        ax0.set_yscale("log")
+    for key, colour, label in (("track_ms", "tab:blue", "tracking"),
+                               ("map_ms", "tab:orange", "mapping")):
+        ax1.plot(f, [float(r[key]) for r in rows], ".-", color=colour, lw=1.0, label=label)
+    ax1.set_xlabel("frame [index]")
+    ax1.set_ylabel("time per frame [ms]")
+    for ax in (ax0, ax1):
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_mesh_errors(path: Path, points, dist_m, threshold_m: float) -> Path:
+    """Top-down view of points sampled on the predicted mesh, coloured by their distance to the
+    ground truth (the accuracy distances), clipped at twice the threshold.
+
+    Args:
+        points: (N, 3) metres (ground-truth frame); dist_m: (N,) metres.
+    """
+    p, d = np.asarray(points, float), 100.0 * np.asarray(dist_m, float)
+    (a, b), _ = _view_axes(p)
+    order = np.argsort(d)  # the worst points drawn last, on top
+    fig, ax = plt.subplots(figsize=(7, 6))
+    sc = ax.scatter(p[order, a], p[order, b], c=d[order], s=2, cmap="viridis", vmin=0,
+                    vmax=200.0 * threshold_m, label="mesh samples (colour: accuracy)")
+    fig.colorbar(sc, ax=ax, label="distance to ground truth [cm]")
+    ax.set_xlabel(f"{_AXES[a]} [m]")
+    ax.set_ylabel(f"{_AXES[b]} [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(f"Reconstruction accuracy, top view ({_AXES[a]}-{_AXES[b]})")
+    ax.legend(loc="upper right", fontsize=8, markerscale=4)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# the report
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "n/a" if not math.isfinite(v) else f"{v:.6g}"
+    return "n/a" if v is None else str(v)
+
+
+def metric_rows(data: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """Flatten nested metrics to ``(dotted name, formatted value)`` rows; lists are left out
+    (per-frame series belong in the plots and in ``metrics.json``)."""
+    rows = []
+    for k, v in data.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            rows += metric_rows(v, name + ".")
+        elif not isinstance(v, (list, tuple)):
+            rows.append((name, _fmt(v)))
+    return rows
+
+
+def _sections(metrics: dict) -> list[tuple[str, list[tuple[str, str]]]]:
+    skip = {"series"}
+    out = [(k, metric_rows(v)) for k, v in metrics.items() if isinstance(v, dict) and k not in skip]
+    top = [(k, _fmt(v)) for k, v in metrics.items() if not isinstance(v, (dict, list))]
+    return ([("summary", top)] if top else []) + out
+
+
+def _markdown(metrics: dict, plots: Sequence[Path], title: str) -> str:
+    lines = [f"# {title}", ""]
+    for name, rows in _sections(metrics):
+        lines += [f"## {name}", "", "| metric | value |", "|---|---|"]
+        lines += [f"| {k} | {v} |" for k, v in rows] + [""]
+    if plots:
+        lines += ["## plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]
+    return "\n".join(lines)
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;color:#222}
+h1{font-size:1.6em}h2{font-size:1.2em;margin-top:1.6em;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;font-size:.9em}td,th{border:1px solid #ddd;padding:3px 8px;
+text-align:left}td.v{font-family:monospace;text-align:right}tr:nth-child(even){background:#f6f6f6}
+figure{margin:1em 0}img{max-width:100%;border:1px solid #eee}figcaption{color:#666}"""
+
+
+def _html(metrics: dict, plots: Sequence[Path], title: str) -> str:
+    e = html.escape
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{e(title)}</title>"
+             f"<style>{_CSS}</style></head><body><h1>{e(title)}</h1>"]
+    for name, rows in _sections(metrics):
+        body = "".join(f"<tr><td>{e(k)}</td><td class='v'>{e(v)}</td></tr>" for k, v in rows)
+        parts.append(f"<h2>{e(name)}</h2><table><tr><th>metric</th><th>value</th></tr>"
+                     f"{body}</table>")
+    if plots:
+        parts.append("<h2>plots</h2>")
+    for p in plots:
+        data = base64.b64encode(Path(p).read_bytes()).decode("ascii")
+        parts.append(f"<figure><img alt='{e(p.stem)}' src='data:image/png;base64,{data}'>"
+                     f"<figcaption>{e(p.name)}</figcaption></figure>")
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+def write_report(out_dir: Path, metrics: dict, plots: Sequence[Path],
+                 title: str = "spslam-pipeline evaluation",
+                 names: tuple[str, str] = ("report.md", "report.html")) -> tuple[Path, Path]:
+    """Write ``report.md`` (linking the PNGs next to it) and a self-contained ``report.html``
+    (PNGs embedded as data URIs, inline CSS, no external assets) into ``out_dir``.
+
+    Args:
+        metrics: nested plain data (``metrics.json``); lists and the ``series`` section are left
+            out of the tables.
+        plots: PNG files, normally inside ``out_dir``.
+    Returns:
+        the paths of the Markdown and HTML files.
+    """
+    out_dir = Path(out_dir)
+    plots = [Path(p) for p in plots]
+    md, page = out_dir / names[0], out_dir / names[1]
+    md.write_text(_markdown(metrics, plots, title))
+    page.write_text(_html(metrics, plots, title))
+    return md, page
+
+
+# ---------------------------------------------------------------------------------------------
+# the evaluation's output folder (both eval modes)
+
+
+def _finite(value):
+    """NaN / inf to None, recursively (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_outputs(out_dir: Path, metrics: dict, frame_rows: Sequence[dict] | None = None
+                  ) -> list[Path]:
+    """Write ``metrics.json`` (strict JSON: non-finite numbers as null), the PNG plots and the
+    report into ``out_dir`` under the ``ARTIFACTS["eval"]`` names; return the files written.
+
+    Args:
+        metrics: the result of :func:`pipeline.stages.evaluate.evaluate` (plus ``run`` and
+            ``rendering`` in workspace mode); its ``series`` feed the plots.
+        frame_rows: the slam stage's ``frames.csv`` rows, for the tracking plot.
+    """
+    names = ARTIFACTS["eval"]
+    out_dir = Path(out_dir)
+    s, plots = metrics.get("series", {}), []
+    if metrics.get("ate"):
+        title = f"Trajectory ({metrics['ate']['protocol']['align']})"
+        plots.append(plot_trajectory(out_dir / names["plot_trajectory"], s["est_xyz"],
+                                     s["gt_xyz"], title))
+        plots.append(plot_ate(out_dir / names["plot_ate"], s["t"], s["ate_m"],
+                              metrics["ate"]["rmse"]))
+    if frame_rows:
+        plots.append(plot_tracking(out_dir / names["plot_tracking"], frame_rows))
+    if metrics.get("reconstruction"):
+        mp = s["mesh_points"]
+        plots.append(plot_mesh_errors(out_dir / names["plot_mesh"], mp["xyz"], mp["dist_m"],
+                                      metrics["options"]["threshold"]))
+    clean = _finite(metrics)
+    (out_dir / names["metrics"]).write_text(json.dumps(clean, indent=1, sort_keys=True) + "\n")
+    md, page = write_report(out_dir, clean, plots,
+                            names=(names["report_md"], names["report_html"]))
+    return [out_dir / names["metrics"], md, page, *plots]
+
+
+def headline(metrics: dict) -> str:
+    """One line of the main numbers, for the log."""
+    parts = []
+    if metrics.get("ate"):
+        parts.append(f"ATE RMSE {100 * metrics['ate']['rmse']:.2f} cm "
+                     f"({metrics['ate']['matched']} poses)")
+    if metrics.get("reconstruction"):
+        r = metrics["reconstruction"]
+        parts.append(f"F1 {r['f1_pct']:.2f} %, acc {r['accuracy_cm']:.2f} cm, "
+                     f"comp {r['completion_cm']:.2f} cm")
+    rend = metrics.get("rendering") or {}
+    if rend.get("depth_l1_cm") is not None:
+        parts.append(f"depth L1 {rend['depth_l1_cm']:.2f} cm, PSNR {rend['psnr_db']:.2f} dB")
+    return "; ".join(parts) or "no metrics (no ground truth given)"

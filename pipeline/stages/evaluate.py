@@ -1,0 +1,366 @@
+"""Stage ``eval``: trajectory, reconstruction, rendering and run metrics, plots and the report.
+
+Two modes share one protocol (:func:`evaluate`, a pure function returning plain data):
+
+- workspace mode (:func:`run`): the estimate is the refined trajectory when ``refine`` is done,
+  else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to the
+  poses the scan carries. Run metrics come from the manifest and ``frames.csv``; rendering metrics
+  from the slam model on held-out frames. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
+- external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
+  truth, written atomically into a folder of the user's choice.
+
+Poses are camera-to-world in the OpenCV camera frame; trajectories are TUM files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from pipeline import report
+from pipeline.errors import InputError, StageError
+from pipeline.mcap_io import ScanReader
+from pipeline.provenance import provenance, write_provenance
+from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
+from pipeline.trajectory import read_tum, write_tum
+from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_file
+from spslam.config import Config, EvalConfig, to_dict
+from spslam.metrics import associate, ate, rpe
+from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics, sample_surface
+from spslam.render_metrics import psnr, render_frame_metrics
+
+SCHEMA = 1
+PLOT_POINTS = 5000  # mesh samples kept for the accuracy plot
+
+
+# ---------------------------------------------------------------------------------------------
+# inputs
+
+
+def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) stamps and (N, 4, 4) poses of a TUM file; missing, malformed or non-finite is an
+    InputError naming the file."""
+    t, poses = read_tum(path)
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(poses))):
+        raise InputError(path, "NaN or infinite values in the trajectory")
+    return t, poses
+
+
+def read_mesh(path: Path) -> trimesh.Trimesh:
+    """A triangle mesh (metres) from a PLY/OBJ/... file; InputError without faces or area."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such mesh file")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types on malformed files
+        raise InputError(path, f"unreadable mesh ({type(e).__name__}: {e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(path, "mesh has no faces")
+    if not np.all(np.isfinite(mesh.vertices)) or not mesh.area > 0:
+        raise InputError(path, "mesh has non-finite vertices or no surface area")
+    return mesh
+
+
+# ---------------------------------------------------------------------------------------------
+# the protocol
+
+
+def _trajectory_metrics(traj: Path, gt_traj: Path, o: EvalConfig
+                        ) -> tuple[dict, np.ndarray | None]:
+    """ATE, RPE and per-frame series; plus the mesh transform (estimate -> ground-truth world)."""
+    t_est, p_est = read_trajectory(traj)
+    t_gt, p_gt = read_trajectory(gt_traj)
+    try:
+        a = ate(t_est, p_est, t_gt, p_gt, max_diff=o.max_time_diff, align=o.align)
+        r = rpe(t_est, p_est, t_gt, p_gt, delta=o.rpe_delta, unit=o.rpe_unit,
+                max_diff=o.max_time_diff)
+        T = _mesh_transform(a, p_est, p_gt, o.mesh_align)
+    except ValueError as e:
+        raise InputError(traj, f"cannot be evaluated against {gt_traj}: {e}") from None
+    res = {"ate": {**a.to_dict(arrays=False), "estimated_frames": len(t_est),
+                   "ground_truth_frames": len(t_gt)},
+           "rpe": r.to_dict(arrays=False),
+           "series": {"t": t_gt[a.idx_gt].tolist(), "ate_m": a.errors.tolist(),
+                      "est_xyz": a.aligned_xyz.tolist(), "gt_xyz": a.gt_xyz.tolist()}}
+    return res, T
+
+
+MESH_ALIGN = ("first_pose", "trajectory", "none")
+
+
+def _mesh_transform(a, p_est: np.ndarray, p_gt: np.ndarray, mode: str) -> np.ndarray | None:
+    """(4, 4) similarity taking the estimate's world to the ground truth's (see
+    ``EvalConfig.mesh_align``), or None for ``"none"``."""
+    if mode not in MESH_ALIGN:
+        raise ValueError(f"mesh_align must be one of {MESH_ALIGN}, got {mode!r}")
+    if mode == "none":
+        return None
+    if mode == "first_pose":
+        return p_gt[a.idx_gt[0]] @ np.linalg.inv(p_est[a.idx_est[0]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = a.scale * a.rotation, a.translation
+    return T
+
+
+def _transformed(mesh: trimesh.Trimesh, T: np.ndarray) -> trimesh.Trimesh:
+    """A copy of ``mesh`` with vertices ``T[:3, :3] v + T[:3, 3]`` (the input is untouched)."""
+    v = np.asarray(mesh.vertices, float) @ T[:3, :3].T + T[:3, 3]
+    return trimesh.Trimesh(vertices=v, faces=np.array(mesh.faces), process=False)
+
+
+def _culled(gt: trimesh.Trimesh, cameras: dict | None, o: EvalConfig, gt_mesh: Path
+            ) -> tuple[trimesh.Trimesh, dict]:
+    if not o.cull_gt or cameras is None:
+        why = "disabled" if not o.cull_gt else "no cameras (external mode or no ground truth)"
+        return gt, {"gt_culling": f"none: {why}"}
+    culled = cull_to_cameras(gt, cameras["poses"], cameras["K"], cameras["width"],
+                             cameras["height"], cameras.get("depth"), o.cull_tolerance)
+    if len(culled.faces) == 0:
+        raise InputError(gt_mesh, "no face of the ground-truth mesh is seen by any camera")
+    return culled, {"gt_culling": {"rule": "face centroid in a camera frustum, not occluded",
+                                   "depth_test": cameras.get("depth") is not None,
+                                   "depth_tolerance_m": o.cull_tolerance,
+                                   "cameras": int(len(cameras["poses"])),
+                                   "faces_before": int(len(gt.faces)),
+                                   "faces_after": int(len(culled.faces))}}
+
+
+def _accuracy_points(pred: trimesh.Trimesh, gt: trimesh.Trimesh, o: EvalConfig, seed: int
+                     ) -> dict:
+    """A subsample of predicted-surface points with their distance to the ground-truth samples,
+    for the accuracy plot (same sampling as the metric, fewer points kept)."""
+    s_pred, s_gt = np.random.SeedSequence(seed).spawn(2)
+    n_plot = min(PLOT_POINTS, o.recon_points)
+    pts = sample_surface(pred, n_plot, np.random.default_rng(s_pred))
+    gt_pts = sample_surface(gt, o.recon_points, np.random.default_rng(s_gt))
+    d, _ = cKDTree(gt_pts).query(pts)
+    return {"xyz": np.round(pts, 4).tolist(), "dist_m": np.round(d, 4).tolist()}
+
+
+def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: int
+           ) -> tuple[dict, dict]:
+    pred, gt = read_mesh(mesh), read_mesh(gt_mesh)
+    steps = {"pred_transform": "none"}
+    if alignment is not None:
+        pred = _transformed(pred, alignment)
+        how = "first matched pose" if o.mesh_align == "first_pose" else f"ATE {o.align}"
+        steps["pred_transform"] = f"estimate world -> ground truth by the {how}"
+        steps["pred_transform_matrix"] = alignment.tolist()
+    gt, cull = _culled(gt, cameras, o, gt_mesh)
+    res = reconstruction_metrics(pred, gt, n=o.recon_points, threshold=o.threshold, seed=seed)
+    out = res.to_dict()
+    out["protocol"] = {**out["protocol"], **steps, **cull}
+    return out, _accuracy_points(pred, gt, o, seed)
+
+
+def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
+             gt_mesh: Path | None = None, options: EvalConfig = EvalConfig(),
+             cameras: dict | None = None, seed: int = 0) -> dict:
+    """The evaluation protocol, shared by the workspace and the external mode.
+
+    Args:
+        traj, gt_traj: TUM trajectories (estimate, ground truth); ATE and RPE when both are given.
+        mesh, gt_mesh: meshes in metres; reconstruction metrics when both are given. The estimate
+            is moved into the ground-truth world first (``options.mesh_align``).
+        options: the :class:`spslam.config.EvalConfig` protocol.
+        cameras: for culling the ground truth: ``{"poses": (N, 4, 4) ground-truth camera-to-world,
+            "K": (3, 3), "width", "height", "depth": None or i -> (H, W) metres}``.
+        seed: the surface sampling seed.
+    Returns:
+        plain JSON-serialisable data: ``ate``, ``rpe``, ``reconstruction`` (each with its
+        protocol, None when not computed), ``inputs`` and ``series`` (per-frame data for plots).
+    """
+    out: dict = {"schema": SCHEMA, "ate": None, "rpe": None, "reconstruction": None,
+                 "inputs": {k: None if v is None else str(v) for k, v in
+                            (("traj", traj), ("gt_traj", gt_traj), ("mesh", mesh),
+                             ("gt_mesh", gt_mesh))},
+                 "options": dataclasses.asdict(options), "series": {}}
+    alignment = None
+    if traj is not None and gt_traj is not None:
+        res, alignment = _trajectory_metrics(Path(traj), Path(gt_traj), options)
+        out["series"].update(res.pop("series"))
+        out.update(res)
+    if mesh is not None and gt_mesh is not None:
+        out["reconstruction"], out["series"]["mesh_points"] = _recon(
+            Path(mesh), Path(gt_mesh), options, alignment, cameras, seed)
+    return out
+
+
+def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
+                 gt_mesh: Path | None, out_dir: Path, options: EvalConfig = EvalConfig(),
+                 log: Callable[[str], None] = print) -> dict:
+    """Evaluate a third-party result with the same protocol; write the same files into
+    ``out_dir`` atomically (a temp folder next to it, then a rename). Returns the metrics."""
+    if (traj is None) != (gt_traj is None) or (mesh is None) != (gt_mesh is None):
+        missing = "--gt-traj" if traj is not None and gt_traj is None else (
+            "--traj" if gt_traj is not None and traj is None else "--mesh / --gt-mesh pair")
+        raise InputError(out_dir, f"incomplete inputs: {missing} missing")
+    if traj is None and mesh is None:
+        raise InputError(out_dir, "nothing to evaluate: give --traj/--gt-traj and/or "
+                                  "--mesh/--gt-mesh")
+    metrics = evaluate(traj, gt_traj, mesh, gt_mesh, options)
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir.with_name(f".tmp-{out_dir.name}-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        report.write_outputs(tmp, metrics)
+        replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    page = out_dir / ARTIFACTS["eval"]["report_html"]
+    log(f"eval: {report.headline(metrics)}; report in {page}")
+    return metrics
+
+
+# ---------------------------------------------------------------------------------------------
+# workspace mode
+
+EVAL_SECTIONS = ("seed", "device", "eval", "volume", "triplane", "decoder", "render")
+
+
+def _done_artifact(ws: Workspace, stage: str, name: str) -> tuple[Path, str] | None:
+    """``(path, sha256)`` of a done stage's artifact, or None when the stage is not done."""
+    rec = ws.record(stage)
+    if not rec or rec.get("status") != "done" or name not in ARTIFACTS.get(stage, {}):
+        return None
+    return ws.artifact(stage, name), rec["outputs"][ARTIFACTS[stage][name]]
+
+
+def _scan_ground_truth(reader: ScanReader, every: int) -> tuple[list, list, list]:
+    """One pass over the scan: (stamps, ground-truth poses or None, held-out frames)."""
+    stamps, poses, held = [], [], []
+    for f in reader:
+        stamps.append(f.timestamp)
+        poses.append(f.pose_gt)
+        if every >= 1 and (f.index + 1) % every == 0:
+            held.append(f)
+    return stamps, poses, held
+
+
+def _depth_stream(reader: ScanReader) -> Callable[[int], np.ndarray]:
+    """``i -> depth (H, W)`` for increasing ``i``, streaming the scan once (culling's access)."""
+    frames = iter(reader)
+    state = {"frame": None}
+
+    def depth(i: int) -> np.ndarray:
+        while state["frame"] is None or state["frame"].index < i:
+            state["frame"] = next(frames)
+        return state["frame"].depth
+    return depth
+
+
+def _rendering(held: list, traj: Path, model: Path, cfg: Config, info) -> dict | None:
+    """Depth L1 / PSNR on the held-out frames, rendered from their estimated poses."""
+    if not held:
+        return None
+    field = _load_field(model, cfg)
+    t_est, p_est = read_trajectory(traj)
+    ie, ig = associate(t_est, [f.timestamp for f in held], max_diff=1e-3)
+    per_frame = []
+    for e, g in zip(ie, ig):
+        f = held[g]
+        m = render_frame_metrics(field, f.rgb, f.depth, info.K, p_est[e], cfg,
+                                 stride=cfg.eval.render_stride)
+        per_frame.append({"frame": f.index, **m})
+    ok = [m for m in per_frame if m["pixels"] > 0]
+    if not ok:
+        return None
+    w = np.array([m["pixels"] for m in ok], float)
+    mse = np.array([10.0 ** (-m["psnr_db"] / 10.0) for m in ok])
+    return {"depth_l1_cm": float(np.sum(w * [m["depth_l1_cm"] for m in ok]) / w.sum()),
+            "psnr_db": psnr(float(np.sum(w * mse) / w.sum())), "frames": len(ok),
+            "per_frame": per_frame,
+            "protocol": {"heldout": f"frames with (index + 1) % {cfg.eval.heldout_every} == 0",
+                         "pose": "estimated", "pixel_stride": cfg.eval.render_stride,
+                         "samples": "depth-guided, bin midpoints (deterministic)",
+                         "aggregate": "pixel-weighted mean depth L1; PSNR of the pooled MSE",
+                         "depth_unit": "cm", "colour_range": "[0, 1]"}}
+
+
+def _load_field(model: Path, cfg: Config):
+    from spslam.field import SceneField
+
+    field = SceneField(cfg)
+    try:
+        field.load_state_dict(torch.load(model, map_location=cfg.device, weights_only=True))
+    except (RuntimeError, KeyError, ValueError) as e:
+        raise StageError(f"{model}: cannot load the scene model with this config ({e})") from None
+    return field.eval()
+
+
+def _run_section(ws: Workspace, stats: Path, model: Path, cfg: Config) -> tuple[dict, list]:
+    rows = read_frame_rows(stats)
+    manifest = ws.read_manifest()
+    slam_rec = manifest["stages"]["slam"]
+    costs = stage_costs(manifest)
+    run = {**costs, "peak_gpu_mb": slam_rec.get("result", {}).get("peak_gpu_mb"),
+           "device": cfg.device, **loop_costs(rows, slam_rec.get("wall_s")),
+           **model_size(_load_field(model, cfg)), "definitions": DEFINITIONS}
+    return run, rows
+
+
+def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path | None = None,
+        force: bool = False, log: Callable[[str], None] = print) -> dict:
+    """Evaluate the workspace's results; outputs in ``WS/eval/``. Returns the metrics."""
+    ws.require_done("slam")
+    src = "refine" if _done_artifact(ws, "refine", "trajectory") else "slam"
+    est = _done_artifact(ws, src, "trajectory")
+    model = _done_artifact(ws, src, "model") or _done_artifact(ws, "slam", "model")
+    stats = _done_artifact(ws, "slam", "stats")
+    mesh = _done_artifact(ws, "mesh", "mesh")
+    scan = _done_artifact(ws, "ingest", "scan")
+    user = {k: Path(p) for k, p in (("gt_traj", gt_traj), ("gt_mesh", gt_mesh)) if p is not None}
+    for k, p in user.items():
+        if not p.is_file():
+            raise InputError(p, f"no such file ({k})")
+    if "gt_mesh" in user and mesh is None:
+        log("eval: a ground-truth mesh was given but the mesh stage is not done: "
+            "no reconstruction metrics")
+    inputs = {"trajectory": est[1], "model": model[1], "stats": stats[1], "scan": scan[1],
+              "mesh": mesh[1] if mesh else None,
+              **{k: sha256_file(p) for k, p in user.items()}}
+    full = to_dict(cfg)
+    scfg = {k: full[k] for k in EVAL_SECTIONS}
+
+    def body(tmp: Path, key: str) -> dict:
+        names = ARTIFACTS["eval"]
+        reader = ScanReader(scan[0])
+        stamps, gt_poses, held = _scan_ground_truth(reader, cfg.eval.heldout_every)
+        has_gt = all(p is not None for p in gt_poses)
+        gt = user.get("gt_traj")
+        if gt is None and has_gt:
+            gt = tmp / names["gt_trajectory"]
+            write_tum(gt, stamps, np.stack(gt_poses))
+        cams = None if not has_gt else {"poses": np.stack(gt_poses), "K": reader.info.K,
+                                        "width": reader.info.width,
+                                        "height": reader.info.height,
+                                        "depth": _depth_stream(reader)}
+        metrics = evaluate(est[0], gt, mesh[0] if mesh else None, user.get("gt_mesh"),
+                           cfg.eval, cams, seed=cfg.seed)
+        metrics["inputs"].update(estimate_from=src, gt_traj_from="argument" if "gt_traj" in user
+                                 else ("scan" if has_gt else None))
+        metrics["run"], rows = _run_section(ws, stats[0], model[0], cfg)
+        metrics["rendering"] = _rendering(held, est[0], model[0], cfg, reader.info)
+        report.write_outputs(tmp, metrics, rows)
+        write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))
+        return {"headline": report.headline(metrics)}
+
+    outcome = ws.run_stage("eval", scfg, inputs, body, force=force, log=log)
+    metrics = json.loads((outcome.out_dir / ARTIFACTS["eval"]["metrics"]).read_text())
+    if not outcome.skipped:
+        log(f"eval: {report.headline(metrics)}; report in "
+            f"{outcome.out_dir / ARTIFACTS['eval']['report_html']}")
+    return metrics

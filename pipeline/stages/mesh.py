@@ -1,0 +1,181 @@
+"""Stage ``mesh``: the slam stage's scene model and trajectory -> a culled, cleaned, coloured mesh.
+
+Outputs (``WS/mesh/``):
+
+- ``mesh_raw.ply``: marching cubes over the allocated voxels, vertex colours from the colour
+  decoder, before culling;
+- ``mesh.ply``: culled to what the estimated cameras observed (``mesh.cull``: frustum, or frustum
+  and a depth test against the ingested depth) and cleaned with pymeshlab;
+- ``mesh_stats.json``: vertex / face counts, the counts removed by each step, timings;
+- ``provenance.json``.
+
+The stage streams the depth frames from the ingest MCAP (every ``mesh.frame_stride``-th), so memory
+does not grow with the recording's length. Poses are camera-to-world, OpenCV camera frame.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import trimesh
+
+from pipeline.errors import InputError, StageError
+from pipeline.mcap_io import ScanReader
+from pipeline.provenance import provenance, write_provenance
+from pipeline.trajectory import read_tum
+from pipeline.workspace import ARTIFACTS, Workspace
+from spslam.config import Config, to_dict
+from spslam.field import SceneField
+from spslam.meshing import CULL_RULES, clean_mesh, cull_mesh, extract_mesh, submesh
+
+FIELD_SECTIONS = ("device", "volume", "triplane", "decoder")
+"""Config sections that define the scene field the model is loaded into."""
+
+
+@dataclass(frozen=True)
+class MeshResult:
+    """What the stage produced."""
+
+    out_dir: Path
+    vertices: int
+    faces: int
+    skipped: bool
+    stats: dict
+
+
+def stage_config(cfg: Config) -> dict:
+    """The parts of the config that change the mesh stage's result."""
+    full = to_dict(cfg)
+    return {"mesh": full["mesh"], **{k: full[k] for k in FIELD_SECTIONS}}
+
+
+def load_field(path: Path, cfg: Config) -> SceneField:
+    """A fresh :class:`SceneField` with the saved model's tensors (``weights_only`` load)."""
+    try:
+        state = torch.load(path, map_location=cfg.device, weights_only=True)
+    except Exception as e:  # a damaged or foreign file: any unpickling / zip error
+        raise InputError(path, f"unreadable model file ({type(e).__name__})") from None
+    field = SceneField(cfg)
+    try:
+        field.load_state_dict(state)
+    except (RuntimeError, KeyError, TypeError, AttributeError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(path, f"model does not fit the config ({msg})") from None
+    return field.eval()
+
+
+class DepthStream:
+    """``i -> (H, W)`` float32 metres (0 = invalid) of frame ``i`` of a scan, read forward.
+
+    Calls must come with increasing ``i`` (as :func:`spslam.meshing.cull_mesh` makes them); frames
+    in between are skipped, so only one frame is in memory at a time."""
+
+    def __init__(self, reader: ScanReader):
+        self._frames = reader.iter_frames(0)
+        self._path = reader.path
+
+    def __call__(self, i: int) -> np.ndarray:
+        for frame in self._frames:
+            if frame.index == i:
+                return frame.depth
+            if frame.index > i:
+                break
+        raise InputError(self._path, f"frame {i} missing or requested out of order")
+
+
+def _write_ply(path: Path, v: np.ndarray, f: np.ndarray, c: np.ndarray) -> None:
+    mesh = trimesh.Trimesh(vertices=v, faces=f, vertex_colors=c, process=False)
+    mesh.export(path, file_type="ply", encoding="binary")
+
+
+def _cull(v, f, c, cfg: Config, scan: Path, trajectory: Path) -> tuple[tuple, dict]:
+    """Cull to the estimated cameras; returns the kept (v, f, c) and what was removed."""
+    m = cfg.mesh
+    _, poses = read_tum(trajectory)
+    reader = ScanReader(scan)
+    if len(poses) != len(reader):
+        raise StageError(f"{trajectory}: {len(poses)} poses for {len(reader)} frames in {scan}")
+    info = reader.info
+    depth = DepthStream(reader) if m.cull == "frustum+depth" else None
+    keep = cull_mesh(v, f, poses, info.K, info.width, info.height, depth_maps=depth,
+                     rule=m.cull, tolerance=m.tolerance, frame_stride=m.frame_stride)
+    kept = submesh(v, f, keep, c)
+    cameras = len(range(0, len(poses), max(m.frame_stride, 1)))
+    return kept, {"rule": m.cull, "cameras": cameras, "faces": int((~keep).sum()),
+                  "vertices": int(len(v) - len(kept[0]))}
+
+
+def _build(tmp: Path, cfg: Config, model: Path, trajectory: Path, scan: Path, log) -> dict:
+    """Extract, cull, clean and write; returns the stats (also written to mesh_stats.json)."""
+    names, m = ARTIFACTS["mesh"], cfg.mesh
+    t0 = time.perf_counter()
+    field = load_field(model, cfg)
+    v, f, c = extract_mesh(field, step=m.step, block_voxels=m.block_voxels)
+    if len(f) == 0:
+        raise StageError(f"{model}: the scene model has no surface to mesh (empty volume)")
+    _write_ply(tmp / names["raw"], v, f, c)
+    raw = {"vertices": int(len(v)), "faces": int(len(f))}
+    t1 = time.perf_counter()
+    log(f"mesh: marching cubes at {m.step * 100:g} cm: {len(v)} vertices, {len(f)} faces")
+    (v, f, c), culled = _cull(v, f, c, cfg, scan, trajectory)
+    t2 = time.perf_counter()
+    log(f"mesh: culling ({m.cull}) removed {culled['faces']} faces")
+    v, f, c, removed = clean_mesh(v, f, c, min_component_faces=m.min_component_faces,
+                                  min_component_diameter=m.min_component_diameter,
+                                  decimate_to=m.decimate_to)
+    if len(f) == 0:
+        raise StageError(f"{model}: no face of the mesh survives culling and clean-up")
+    _write_ply(tmp / names["mesh"], v, f, c)
+    t3 = time.perf_counter()
+    log("mesh: clean-up removed " + ", ".join(f"{k} {n}" for k, n in removed.items() if n)
+        + f"; final {len(v)} vertices, {len(f)} faces")
+    stats = {"raw": raw, "culled": culled, "cleaned": removed,
+             "final": {"vertices": int(len(v)), "faces": int(len(f))},
+             "timing_s": {"extract": round(t1 - t0, 3), "cull": round(t2 - t1, 3),
+                          "clean": round(t3 - t2, 3), "total": round(t3 - t0, 3)}}
+    (tmp / names["stats"]).write_text(json.dumps(stats, indent=2, sort_keys=True) + "\n")
+    return stats
+
+
+def _check(cfg: Config) -> None:
+    """One-line errors for mesh settings out of range (before anything runs)."""
+    m = cfg.mesh
+    if m.cull not in CULL_RULES:
+        raise StageError(f"mesh.cull must be one of {', '.join(CULL_RULES)}; got '{m.cull}'")
+    if not (m.step > 0 and m.block_voxels >= 1 and m.frame_stride >= 1 and m.tolerance >= 0
+            and m.min_component_faces >= 0 and m.decimate_to >= 0):
+        raise StageError("mesh: step > 0, block_voxels >= 1, frame_stride >= 1 and tolerance, "
+                         f"min_component_faces, decimate_to >= 0 are required; got {m}")
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise StageError(f"device '{cfg.device}' requested but CUDA is not available")
+
+
+def run(ws: Workspace, cfg: Config, force: bool = False,
+        log: Callable[[str], None] = print) -> MeshResult:
+    """Mesh the slam stage's scene model, cull it to the estimated cameras and clean it."""
+    _check(cfg)
+    slam = ws.require_done("slam")["outputs"]
+    ingest = ws.require_done("ingest")["outputs"]
+    sn = ARTIFACTS["slam"]
+    inputs = {"model": slam[sn["model"]], "trajectory": slam[sn["trajectory"]],
+              "scan": ingest[ARTIFACTS["ingest"]["scan"]]}
+    scfg = stage_config(cfg)
+
+    def body(tmp: Path, key: str) -> dict:
+        stats = _build(tmp, cfg, ws.artifact("slam", "model"), ws.artifact("slam", "trajectory"),
+                       ws.artifact("ingest", "scan"), log)
+        write_provenance(tmp / ARTIFACTS["mesh"]["provenance"],
+                         provenance("mesh", scfg, inputs, key, {"stats": stats}))
+        return stats
+
+    outcome = ws.run_stage("mesh", scfg, inputs, body, force=force, log=log)
+    stats = outcome.record.get("result", {})
+    final = stats.get("final", {})
+    return MeshResult(outcome.out_dir, final.get("vertices", 0), final.get("faces", 0),
+                      outcome.skipped, stats)

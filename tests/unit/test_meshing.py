@@ -1,0 +1,188 @@
+"""Mesh extraction over the allocated voxels, culling to the cameras, pymeshlab clean-up."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from spslam.meshing import clean_mesh, cull_mesh, extract_mesh, submesh
+from spslam.volume import SparseVolume, pack_coords
+
+VOX = 0.04
+
+
+class AnalyticField:
+    """A stand-in for SceneField: an analytic SDF (metres) on a real SparseVolume."""
+
+    def __init__(self, sdf, volume: SparseVolume, truncation: float = 0.08):
+        self.sdf, self.volume, self.tr = sdf, volume, truncation
+
+    def geometry(self, points):
+        _, valid = self.volume.query(points)
+        t = torch.clamp(self.sdf(points.double()) / self.tr, -1, 1).to(points.dtype)
+        return torch.where(valid, t, torch.ones_like(t)), valid
+
+    def color(self, points):
+        return torch.clamp(points * 0.5 + 0.5, 0, 1)
+
+
+def _volume(voxels: np.ndarray) -> SparseVolume:
+    """A SparseVolume whose complete voxels include the given (V, 3) voxel indices."""
+    vol = SparseVolume(VOX)
+    corners = torch.from_numpy(voxels)[:, None, :] + torch.tensor(
+        list(itertools.product((0, 1), repeat=3)))
+    vol.allocate(pack_coords(corners.reshape(-1, 3)))
+    return vol
+
+
+def _grid_voxels(lo, hi) -> np.ndarray:
+    axes = [np.arange(a, b) for a, b in zip(lo, hi)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def _sphere(radius=0.3, centre=(0.05, -0.02, 0.01), band=2):
+    c = torch.tensor(centre, dtype=torch.float64)
+    vox = _grid_voxels((-12, -12, -12), (12, 12, 12))
+    d = np.linalg.norm((vox + 0.5) * VOX - np.array(centre), axis=1) - radius
+    vol = _volume(vox[np.abs(d) < band * VOX])
+    return AnalyticField(lambda p: (p - c).norm(dim=-1) - radius, vol), np.array(centre), radius
+
+
+def test_sphere_surface_is_reproduced():
+    field, c, r = _sphere()
+    v, f, col = extract_mesh(field, step=0.02, block_voxels=4)
+    assert v.dtype == np.float64 and f.dtype == np.int64 and col.dtype == np.uint8
+    assert v.shape[1] == 3 and col.shape == v.shape and len(f) > 1000
+    err = np.abs(np.linalg.norm(v - c, axis=1) - r)
+    assert err.max() < 0.003, err.max()
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_watertight  # the block seams are welded
+    normals_out = np.einsum("ij,ij->i", mesh.face_normals, mesh.triangles_center - c)
+    assert (normals_out > 0).all()  # faces face free space
+    expect = np.round(np.clip(v * 0.5 + 0.5, 0, 1) * 255)
+    assert np.abs(col.astype(float) - expect).max() <= 1
+
+
+def test_block_size_does_not_change_the_mesh():
+    field, _, _ = _sphere()
+    a = extract_mesh(field, step=0.02, block_voxels=2)
+    b = extract_mesh(field, step=0.02, block_voxels=16)
+    assert a[0].shape == b[0].shape and a[1].shape == b[1].shape
+    # vertices come sorted by grid edge; scikit-image returns float32 block-local positions
+    np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-7)
+
+    def canon(faces):
+        rot = np.array([np.roll(fc, -int(np.argmin(fc))) for fc in faces])
+        return rot[np.lexsort(rot.T[::-1])]
+
+    np.testing.assert_array_equal(canon(a[1]), canon(b[1]))
+
+
+def test_no_faces_outside_allocated_voxels():
+    """A field with surfaces everywhere, allocated in a slab only, gives faces only in the slab."""
+    lo, hi = np.array([-5, -4, 2]), np.array([6, 5, 5])
+    vol = _volume(_grid_voxels(lo, hi))
+    field = AnalyticField(lambda p: 0.03 * torch.sin(p.sum(-1) * 40.0), vol)
+    v, f, _ = extract_mesh(field, step=0.01, block_voxels=3)
+    assert len(f) > 100
+    # samples on the slab's upper faces lie in unallocated voxels: the last valid ones are a step in
+    assert (v >= lo * VOX - 1e-9).all() and (v <= hi * VOX - 0.01 + 1e-9).all()
+
+
+def test_empty_volume_and_bad_arguments():
+    field = AnalyticField(lambda p: p[:, 0], SparseVolume(VOX))
+    v, f, c = extract_mesh(field)
+    assert v.shape == (0, 3) and f.shape == (0, 3) and c.shape == (0, 3)
+    with pytest.raises(ValueError):
+        extract_mesh(field, step=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# culling
+
+K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+W, H = 64, 48
+
+
+def _wall(z, half=0.3, n=6, x0=0.0):
+    """A square wall of 2 n^2 faces at depth z (normal along z), centred on (x0, 0)."""
+    s = np.linspace(-half, half, n + 1)
+    xx, yy = np.meshgrid(s + x0, s, indexing="ij")
+    v = np.stack([xx.ravel(), yy.ravel(), np.full(xx.size, z)], -1)
+    i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]
+    i = i.ravel()
+    f = np.concatenate([np.stack([i, i + n + 1, i + 1], -1),
+                        np.stack([i + 1, i + n + 1, i + n + 2], -1)])
+    return v, f
+
+
+def _concat(*meshes):
+    vs, fs, k = [], [], 0
+    for v, f in meshes:
+        vs.append(v)
+        fs.append(f + k)
+        k += len(v)
+    return np.concatenate(vs), np.concatenate(fs)
+
+
+def test_cull_removes_unseen_walls():
+    """Camera at the origin looking along +z inside a box: the wall behind it and a wall far to
+    the side are removed, every face of them; the seen wall is kept whole."""
+    seen, behind, side = _wall(1.0), _wall(-1.0), _wall(0.8, x0=3.0)
+    v, f = _concat(seen, behind, side)
+    keep = cull_mesh(v, f, np.eye(4)[None], K, W, H, rule="frustum")
+    n = len(seen[1])
+    assert keep[:n].all() and not keep[n:].any()
+    # a second camera turned around sees the back wall
+    turn = np.diag([-1.0, 1.0, -1.0, 1.0])
+    keep2 = cull_mesh(v, f, np.stack([np.eye(4), turn]), K, W, H, rule="frustum")
+    assert keep2[:2 * n].all() and not keep2[2 * n:].any()
+
+
+def test_depth_rule_removes_faces_behind_the_observed_depth():
+    front, near_behind, far_behind = _wall(1.0, 0.1), _wall(1.03, 0.1), _wall(1.5, 0.1)
+    v, f = _concat(front, near_behind, far_behind)
+    depth = np.ones((1, H, W))
+    n = len(front[1])
+    frustum = cull_mesh(v, f, np.eye(4)[None], K, W, H, rule="frustum")
+    assert frustum.all()
+    keep = cull_mesh(v, f, np.eye(4)[None], K, W, H, depth_maps=depth, tolerance=0.05)
+    assert keep[:2 * n].all() and not keep[2 * n:].any()
+    depth[:] = 0  # no valid depth: nothing observed
+    assert not cull_mesh(v, f, np.eye(4)[None], K, W, H, depth_maps=depth).any()
+    with pytest.raises(ValueError):
+        cull_mesh(v, f, np.eye(4)[None], K, W, H, rule="frustum+depth")
+    with pytest.raises(ValueError):
+        cull_mesh(v, f, np.eye(4)[None], K, W, H, rule="nope")
+
+
+# ---------------------------------------------------------------------------------------------
+# clean-up
+
+
+def test_clean_removes_small_floating_component():
+    big = _wall(1.0, 0.5, 20)  # 800 faces
+    small = _wall(3.0, 0.01, 1)  # 2 faces, far away
+    v, f = _concat(big, small)
+    v = np.concatenate([v, v[:1]])  # a duplicate of vertex 0, used by face 0 instead of it
+    f[0, 0] = len(v) - 1
+    col = (np.arange(len(v))[:, None] * [1, 3, 7] % 256).astype(np.uint8)
+    vo, fo, co, removed = clean_mesh(v, f, col, min_component_faces=10)
+    assert removed["small_component_faces"] == 2
+    assert removed["duplicate_vertices"] == 1
+    assert len(fo) == 800 and vo.shape == co.shape and co.dtype == np.uint8
+    # colours travel with their vertices
+    lookup = {tuple(np.round(p, 9)): tuple(c) for p, c in zip(v[:-1], col[:-1])}
+    assert all(lookup[tuple(np.round(p, 9))] == tuple(c) for p, c in zip(vo, co))
+    _, fd, _, rd = clean_mesh(v, f, col, min_component_faces=10, decimate_to=200)
+    assert len(fd) <= 210 and rd["decimation_faces"] > 500
+
+
+def test_submesh_drops_unused_vertices():
+    v, f = _wall(1.0, 0.3, 2)
+    c = np.arange(len(v) * 3).reshape(-1, 3)
+    vs, fs, cs = submesh(v, f, np.arange(len(f)) < 2, c)
+    assert len(fs) == 2 and len(vs) == len(np.unique(f[:2])) and cs.shape == vs.shape
+    np.testing.assert_array_equal(vs[fs], v[f[:2]])

@@ -1,0 +1,50 @@
+"""Plots and the self-contained report."""
+
+import re
+
+import numpy as np
+
+from pipeline.report import (metric_rows, plot_ate, plot_mesh_errors, plot_tracking,
+                             plot_trajectory, write_report)
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _circle(n=50):
+    a = np.linspace(0, 2 * np.pi, n)
+    gt = np.stack([np.cos(a), 0.1 * np.sin(3 * a), np.sin(a)], 1)
+    return gt, gt + 0.01
+
+
+def test_plots_are_pngs(tmp_path):
+    gt, est = _circle()
+    rows = [{"frame": i, "track_loss": 0.1 / (i + 1), "track_ms": 5.0 + i,
+             "map_ms": 20.0 * (i % 5 == 0)} for i in range(10)]
+    rows[0]["track_loss"] = float("nan")  # the first frame is not tracked
+    paths = [plot_trajectory(tmp_path / "t.png", est, gt),
+             plot_ate(tmp_path / "a.png", np.arange(50) * 0.1, np.full(50, 0.01), 0.01),
+             plot_tracking(tmp_path / "k.png", rows),
+             plot_mesh_errors(tmp_path / "m.png", gt, np.linspace(0, 0.1, 50), 0.05)]
+    for p in paths:
+        assert p.read_bytes()[:8] == PNG and p.stat().st_size > 5000
+
+
+def test_report_is_self_contained(tmp_path):
+    gt, est = _circle()
+    png = plot_trajectory(tmp_path / "traj.png", est, gt)
+    metrics = {"schema": 1, "ate": {"rmse": 0.0081, "protocol": {"align": "se3"}},
+               "rendering": None, "series": {"t": [1.0, 2.0]}, "psnr": float("inf")}
+    md, page = write_report(tmp_path, metrics, [png])
+    text = page.read_text()
+    assert text.startswith("<!DOCTYPE html>") and "<style>" in text
+    srcs = re.findall(r"src=['\"]([^'\"]*)", text)
+    assert len(srcs) == 1 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert "href=" not in text and "<h2>ate</h2>" in text and "0.0081" in text
+    assert "series" not in text  # per-frame data stays out of the tables
+    m = md.read_text()
+    assert "## ate" in m and "| protocol.align | se3 |" in m and "![traj](traj.png)" in m
+
+
+def test_metric_rows_flatten_and_format():
+    rows = metric_rows({"a": {"b": 1.23456789, "c": None, "d": [1, 2]}, "e": float("nan")})
+    assert rows == [("a.b", "1.23457"), ("a.c", "n/a"), ("e", "n/a")]
