@@ -37,6 +37,7 @@ mapping:
   every: 5
   pixels: 2048
   iters: 20
+  iters_first: 300
   n_recent: 20
   n_covisible: 90
   n_random: 90

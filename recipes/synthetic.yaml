@@ -3,4 +3,6 @@ inherit: base
 ingest:
   format: tum
 tracking:
-  iters: 6
+  # The paper's Synthetic RGB-D ablation tracks with 10 iterations. Our generated path turns up to
+  # 1.8 degrees per frame; 6 iterations from a zero-velocity start do not converge on frame 1.
+  iters: 10

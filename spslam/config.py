@@ -120,6 +120,9 @@ class TrackingConfig:
     """Adam learning rate of the translation."""
     const_velocity: bool = True
     """Start each frame from a constant-velocity prediction."""
+    resample: bool = True
+    """Draw new pixels every iteration (the paper). False draws one batch per frame, so the
+    losses compared to keep the best pose are of the same pixels."""
 
 
 @dataclass(frozen=True)
@@ -136,8 +139,9 @@ class MappingConfig:
     """Mp: rays per mapping iteration, spread over the selected frames."""
     iters: int = 20
     """Im: mapping iterations per mapping step."""
-    iters_first: int = 100
-    """Mapping iterations on the first frame, when the decoders are still untrained."""
+    iters_first: int = 300
+    """Mapping iterations on the first frame, when the decoders are still untrained (at 100 the
+    first map's loss was still 0.39 on the 640x480 generated scene; at 300, 0.016)."""
     n_recent: int = 20
     """Most recent frames always selected."""
     n_covisible: int = 90
@@ -157,6 +161,8 @@ class MappingConfig:
     """Learning rate of both decoders."""
     lr_pose: float = 0.001
     """Learning rate of the selected frames' poses."""
+    optimize_poses: bool = True
+    """Optimise the selected frames' poses with the map (the paper). False keeps tracked poses."""
     strategy: str = "pixeldb"
     """'pixeldb' (the paper's) or 'keyframe' (the KF-strategy ablation)."""
     keyframe_every: int = 4

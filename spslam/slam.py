@@ -155,7 +155,8 @@ class SpSlam:
             ids = select_frames(k, covis, mc, self.gen)
         iters = mc.iters_first if k == 0 else mc.iters
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
-                       iters=iters, optimise_poses=self.cfg.tracking.enabled)
+                       iters=iters,
+                       optimise_poses=self.cfg.tracking.enabled and mc.optimize_poses)
         return len(res.losses), (res.losses[-1] if res.losses else float("nan"))
 
     # ---------------------------------------------------------------------------------- state

@@ -90,8 +90,10 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
     opt = torch.optim.Adam([{"params": [quat], "lr": tc.lr_rot},
                             {"params": [trans], "lr": tc.lr_trans}])
     best_loss, best_pose, losses = float("inf"), init.detach().clone(), []
-    for _ in range(tc.iters):
-        uv = sampler.sample(tc.pixels, gen)
+    uv = sampler.sample(tc.pixels, gen)
+    for it in range(tc.iters):
+        if tc.resample and it > 0:
+            uv = sampler.sample(tc.pixels, gen)
         pose = torch.cat([trans, quat])
         loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
         value = float(loss.detach())

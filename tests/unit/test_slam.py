@@ -95,3 +95,24 @@ def test_state_dict_round_trip_continues_identically(frames):
     assert torch.equal(resumed.poses, ref.poses)
     for k, v in ref.field.state_dict().items():
         assert torch.equal(resumed.field.state_dict()[k], v), k
+
+
+def _tracked_and_final(seq, K, extra):
+    cfg = load_recipe("synthetic", FAST + list(extra))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        slam = SpSlam(cfg, K, 48, 36)
+    tracked = []
+    for rgb, depth, gt in seq:
+        slam.step(rgb, depth, gt)
+        tracked.append(slam.poses[-1].clone())
+    return torch.stack(tracked), slam.poses
+
+
+@pytest.mark.parametrize("optimise", [True, False])
+def test_mapping_pose_optimisation_switch(frames, optimise):
+    seq, K = frames
+    tracked, final = _tracked_and_final(seq, K, [f"mapping.optimize_poses={optimise}"])
+    # frame 5 is a mapping step: with the switch on, it moves the poses of frames 1..4
+    assert torch.equal(final[0], tracked[0])
+    assert torch.equal(final[1:5], tracked[1:5]) is not optimise
