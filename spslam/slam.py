@@ -28,7 +28,7 @@ from torch import Tensor
 from spslam.config import Config
 from spslam.encoder import load_encoder
 from spslam.field import SceneField
-from spslam.geometry import depth_to_camera_points, matrix_to_pose7, pose7_to_matrix
+from spslam.geometry import matrix_to_pose7, pose7_to_matrix
 from spslam.mapping import map_step
 from spslam.pixeldb import PixelDB
 from spslam.selection import covisibility, select_frames, select_keyframes
@@ -184,13 +184,3 @@ class SpSlam:
         self.gen.set_state(state["rng"])
         self.stats = [FrameStats(**s) for s in state["stats"]]
 
-
-def model_size_mb(field: SceneField) -> float:
-    """Scene model size in MB (10^6 bytes)."""
-    return field.nbytes / 1e6
-
-
-def camera_points(depth: Tensor, K: Tensor) -> Tensor:
-    """Camera-frame points of the valid pixels of a depth map, (N, 3)."""
-    pts, valid = depth_to_camera_points(depth, K)
-    return pts[valid]

@@ -20,7 +20,7 @@ from pipeline.provenance import provenance, write_provenance
 from pipeline.sources import open_source
 from pipeline.sources.base import SourceSequence
 from pipeline.sources.images import read_color, read_depth
-from pipeline.workspace import ARTIFACTS, Workspace, sha256_file
+from pipeline.workspace import ARTIFACTS, Workspace, sha256_file, sha256_json
 from spslam.config import Config, IngestConfig
 
 
@@ -36,8 +36,6 @@ class IngestResult:
 
 def fingerprint(files: list[Path]) -> str:
     """Cheap change detector for the stage key: path, size and mtime of every source file."""
-    from pipeline.workspace import sha256_json
-
     rows = []
     for p in files:
         st = p.stat()
@@ -45,18 +43,18 @@ def fingerprint(files: list[Path]) -> str:
     return sha256_json(rows)
 
 
-def _selected(seq: SourceSequence, cfg: IngestConfig):
-    end = None if cfg.end < 0 else cfg.end
-    return itertools.islice(seq.frames(), cfg.start, end, max(cfg.stride, 1))
+def _selection(cfg: IngestConfig) -> slice:
+    return slice(cfg.start, None if cfg.end < 0 else cfg.end, max(cfg.stride, 1))
 
 
-def _write(seq: SourceSequence, cfg: IngestConfig, out: Path, log: Callable) -> tuple[int, dict]:
+def _write(seq: SourceSequence, cfg: IngestConfig, out: Path) -> tuple[int, dict]:
     K = seq.intrinsics.matrix()
-    total = len(range(seq.num_frames)[cfg.start:(None if cfg.end < 0 else cfg.end):max(cfg.stride, 1)])
+    sel = _selection(cfg)
+    total = len(range(seq.num_frames)[sel])
     n = 0
     with ScanWriter(out, compression=cfg.compression) as writer:
         with progress_bar(total, "ingest", "frame") as bar:
-            for frame in _selected(seq, cfg):
+            for frame in itertools.islice(seq.frames(), sel.start, sel.stop, sel.step):
                 depth = read_depth(frame, seq)
                 rgb, jpeg = read_color(frame, seq)
                 writer.write_frame(n, frame.timestamp, rgb, depth, K, frame.pose, jpeg=jpeg)
@@ -95,7 +93,7 @@ def run(ws: Workspace, cfg: Config, src: Path, force: bool = False,
 
     def body(tmp: Path, key: str) -> dict:
         mcap = tmp / ARTIFACTS["ingest"]["scan"]
-        n, hashes = _write(seq, cfg.ingest, mcap, log)
+        n, hashes = _write(seq, cfg.ingest, mcap)
         write_provenance(tmp / ARTIFACTS["ingest"]["provenance"],
                          provenance("ingest", stage_cfg, {"source_files": hashes}, key))
         return {"frames": n, "format": seq.format, "bytes": mcap.stat().st_size}
