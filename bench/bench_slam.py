@@ -111,7 +111,9 @@ def main() -> int:
         shutil.rmtree(work, ignore_errors=True)
     stamp = time.strftime("%Y-%m-%d")
     args.out.mkdir(parents=True, exist_ok=True)
-    base = args.out / f"slam{'-quick' if args.quick else ''}-{stamp}-{platform.node()}"
+    tag = "-quick" if args.quick else ""
+    tag += "".join(f"-{n}" for n in names) if args.case else ""
+    base = args.out / f"slam{tag}-{stamp}-{platform.node()}"
     report = {"benchmark": "slam", "date": stamp, "host": platform.node(), "quick": args.quick,
               "results": rows}
     base.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
