@@ -276,3 +276,22 @@ def decode_color(msg) -> np.ndarray:
     if bgr is None:
         raise ValueError("cannot decode compressed colour image")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class DepthStream:
+    """``i -> (H, W)`` float32 metres (0 = invalid) of frame ``i`` of a scan, read forward.
+
+    Calls must come with increasing ``i`` (as :func:`spslam.meshing.cull_mesh` makes them); frames
+    in between are skipped, so only one frame is in memory at a time."""
+
+    def __init__(self, reader: ScanReader):
+        self._frames = reader.iter_frames(0)
+        self._path = reader.path
+
+    def __call__(self, i: int) -> np.ndarray:
+        for frame in self._frames:
+            if frame.index == i:
+                return frame.depth
+            if frame.index > i:
+                break
+        raise InputError(self._path, f"frame {i} missing or requested out of order")

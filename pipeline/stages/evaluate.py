@@ -22,13 +22,13 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import torch
 import trimesh
 from scipy.spatial import cKDTree
 
 from pipeline import report
-from pipeline.errors import InputError, StageError
-from pipeline.mcap_io import ScanReader
+from pipeline.errors import InputError
+from pipeline.mcap_io import DepthStream, ScanReader
+from pipeline.models import load_field
 from pipeline.provenance import provenance, write_provenance
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
@@ -250,23 +250,10 @@ def _scan_ground_truth(reader: ScanReader, every: int) -> tuple[list, list, list
     return stamps, poses, held
 
 
-def _depth_stream(reader: ScanReader) -> Callable[[int], np.ndarray]:
-    """``i -> depth (H, W)`` for increasing ``i``, streaming the scan once (culling's access)."""
-    frames = iter(reader)
-    state = {"frame": None}
-
-    def depth(i: int) -> np.ndarray:
-        while state["frame"] is None or state["frame"].index < i:
-            state["frame"] = next(frames)
-        return state["frame"].depth
-    return depth
-
-
-def _rendering(held: list, traj: Path, model: Path, cfg: Config, info) -> dict | None:
+def _rendering(held: list, traj: Path, field, cfg: Config, info) -> dict | None:
     """Depth L1 / PSNR on the held-out frames, rendered from their estimated poses."""
     if not held:
         return None
-    field = _load_field(model, cfg)
     t_est, p_est = read_trajectory(traj)
     ie, ig = associate(t_est, [f.timestamp for f in held], max_diff=1e-3)
     per_frame = []
@@ -290,25 +277,14 @@ def _rendering(held: list, traj: Path, model: Path, cfg: Config, info) -> dict |
                          "depth_unit": "cm", "colour_range": "[0, 1]"}}
 
 
-def _load_field(model: Path, cfg: Config):
-    from spslam.field import SceneField
-
-    field = SceneField(cfg)
-    try:
-        field.load_state_dict(torch.load(model, map_location=cfg.device, weights_only=True))
-    except (RuntimeError, KeyError, ValueError) as e:
-        raise StageError(f"{model}: cannot load the scene model with this config ({e})") from None
-    return field.eval()
-
-
-def _run_section(ws: Workspace, stats: Path, model: Path, cfg: Config) -> tuple[dict, list]:
+def _run_section(ws: Workspace, stats: Path, field, cfg: Config) -> tuple[dict, list]:
     rows = read_frame_rows(stats)
     manifest = ws.read_manifest()
     slam_rec = manifest["stages"]["slam"]
     costs = stage_costs(manifest)
     run = {**costs, "peak_gpu_mb": slam_rec.get("result", {}).get("peak_gpu_mb"),
            "device": cfg.device, **loop_costs(rows, slam_rec.get("wall_s")),
-           **model_size(_load_field(model, cfg)), "definitions": DEFINITIONS}
+           **model_size(field), "definitions": DEFINITIONS}
     return run, rows
 
 
@@ -347,13 +323,14 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
         cams = None if not has_gt else {"poses": np.stack(gt_poses), "K": reader.info.K,
                                         "width": reader.info.width,
                                         "height": reader.info.height,
-                                        "depth": _depth_stream(reader)}
+                                        "depth": DepthStream(reader)}
         metrics = evaluate(est[0], gt, mesh[0] if mesh else None, user.get("gt_mesh"),
                            cfg.eval, cams, seed=cfg.seed)
         metrics["inputs"].update(estimate_from=src, gt_traj_from="argument" if "gt_traj" in user
                                  else ("scan" if has_gt else None))
-        metrics["run"], rows = _run_section(ws, stats[0], model[0], cfg)
-        metrics["rendering"] = _rendering(held, est[0], model[0], cfg, reader.info)
+        field = load_field(model[0], cfg)
+        metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
+        metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info)
         report.write_outputs(tmp, metrics, rows)
         write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))
         return {"headline": report.headline(metrics)}

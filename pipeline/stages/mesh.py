@@ -25,13 +25,13 @@ import numpy as np
 import torch
 import trimesh
 
-from pipeline.errors import InputError, StageError
-from pipeline.mcap_io import ScanReader
+from pipeline.errors import StageError
+from pipeline.mcap_io import DepthStream, ScanReader
+from pipeline.models import load_field
 from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
-from spslam.field import SceneField
 from spslam.meshing import CULL_RULES, clean_mesh, cull_mesh, extract_mesh, submesh
 
 FIELD_SECTIONS = ("device", "volume", "triplane", "decoder")
@@ -53,40 +53,6 @@ def stage_config(cfg: Config) -> dict:
     """The parts of the config that change the mesh stage's result."""
     full = to_dict(cfg)
     return {"mesh": full["mesh"], **{k: full[k] for k in FIELD_SECTIONS}}
-
-
-def load_field(path: Path, cfg: Config) -> SceneField:
-    """A fresh :class:`SceneField` with the saved model's tensors (``weights_only`` load)."""
-    try:
-        state = torch.load(path, map_location=cfg.device, weights_only=True)
-    except Exception as e:  # a damaged or foreign file: any unpickling / zip error
-        raise InputError(path, f"unreadable model file ({type(e).__name__})") from None
-    field = SceneField(cfg)
-    try:
-        field.load_state_dict(state)
-    except (RuntimeError, KeyError, TypeError, AttributeError) as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InputError(path, f"model does not fit the config ({msg})") from None
-    return field.eval()
-
-
-class DepthStream:
-    """``i -> (H, W)`` float32 metres (0 = invalid) of frame ``i`` of a scan, read forward.
-
-    Calls must come with increasing ``i`` (as :func:`spslam.meshing.cull_mesh` makes them); frames
-    in between are skipped, so only one frame is in memory at a time."""
-
-    def __init__(self, reader: ScanReader):
-        self._frames = reader.iter_frames(0)
-        self._path = reader.path
-
-    def __call__(self, i: int) -> np.ndarray:
-        for frame in self._frames:
-            if frame.index == i:
-                return frame.depth
-            if frame.index > i:
-                break
-        raise InputError(self._path, f"frame {i} missing or requested out of order")
 
 
 def _write_ply(path: Path, v: np.ndarray, f: np.ndarray, c: np.ndarray) -> None:
