@@ -12,7 +12,7 @@ import click
 from pipeline.errors import PipelineError
 from pipeline.progress import stage_logger
 from pipeline.recipes import dump_config, load_recipe, load_saved
-from pipeline.workspace import Workspace, atomic_write_text
+from pipeline.workspace import STAGES, Workspace, atomic_write_text
 
 _DEBUG = {"on": False}
 
@@ -166,6 +166,42 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
     stage.run(workspace, cfg, gt_traj=gt_traj, gt_mesh=gt_mesh, force=force,
               log=stage_logger(workspace.log_path("eval")))
     save_config(workspace, cfg)
+
+
+@cli.command("run")
+@click.argument("paths", nargs=-1, required=True, metavar="[SRC] WS",
+                type=click.Path(path_type=Path))
+@click.option("--from", "start", default=None, type=click.Choice(STAGES),
+              help="First stage to run (default: ingest).")
+@click.option("--to", "stop", default=None, type=click.Choice(STAGES),
+              help="Last stage to run (default: eval).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
+              help="Torch device (default: the config's, normally cpu).")
+@recipe_opt
+@set_opt
+@force_opt
+def run_cmd(paths, start, stop, device, recipe, sets, force) -> None:
+    """Run the stage chain ingest -> slam -> refine -> mesh -> texture -> eval on recording SRC
+    into workspace WS, skipping stages that are up to date. SRC may be left out with --from after
+    ingest."""
+    from pipeline.runner import run_chain
+
+    if len(paths) > 2:
+        raise click.UsageError("give at most two paths: [SRC] WS")
+    src, ws = (None, paths[0]) if len(paths) == 1 else paths
+    workspace = Workspace(ws)
+    extra = (f"device={device}",) if device else ()
+    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
+    if src is None and (start is None or start == "ingest"):
+        rec = workspace.record("ingest") if workspace.manifest_path.exists() else None
+        if rec is None or rec.get("status") != "done":
+            raise click.UsageError("give the source recording SRC, or --from a stage after "
+                                   "ingest")
+        start = "slam"  # the workspace's scan is already ingested
+    save_config(workspace, cfg)
+    run_chain(workspace, cfg, src=src, start=start, stop=stop, force=force, echo=click.echo)
+    if (stop or "eval") == "eval" and workspace.artifact("eval", "report_html").exists():
+        click.echo(f"run: report at {workspace.artifact('eval', 'report_html')}")
 
 
 @cli.command()

@@ -207,7 +207,7 @@ class EvalConfig:
     """Maximum timestamp difference (s) when associating estimated and ground-truth poses."""
     align: str = "se3"
     """Trajectory alignment before ATE: se3 (rigid, no scale), sim3 (with scale) or none."""
-    rpe_delta: float = 1
+    rpe_delta: float = 1.0
     """RPE pair distance, in rpe_unit."""
     rpe_unit: str = "frames"
     """Unit of rpe_delta: frames or seconds."""

@@ -53,3 +53,19 @@ def test_resolved_config_round_trip(tmp_path):
     p = tmp_path / "config.yaml"
     p.write_text(dump_config(cfg))
     assert load_saved(p) == cfg
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in RECIPES_DIR.glob("*.yaml")))
+def test_saved_config_round_trip_is_exact(tmp_path, name):
+    """Stage keys hash the config as JSON, so a saved-and-reloaded config must serialise to the
+    same JSON (an int default on a float field would change the key and rerun stages)."""
+    import json
+
+    from pipeline.recipes import dump_config, load_recipe, load_saved
+    from spslam.config import to_dict
+
+    cfg = load_recipe(name)
+    path = tmp_path / "config.yaml"
+    path.write_text(dump_config(cfg))
+    assert json.dumps(to_dict(load_saved(path)), sort_keys=True) == \
+        json.dumps(to_dict(cfg), sort_keys=True)

@@ -1,0 +1,82 @@
+"""The stage chain: ingest -> slam -> refine -> mesh -> texture -> eval in one workspace.
+
+Each stage skips itself when its record is current (workspace manifest), so running the chain
+again does only what is missing or stale, and resumes a stage that was interrupted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from pipeline.errors import PipelineError
+from pipeline.progress import stage_logger
+from pipeline.workspace import STAGES, Workspace
+
+
+def _ingest(ws, cfg, src, force, log):
+    from pipeline.stages import ingest
+    if src is None:
+        raise PipelineError("the chain starts at ingest but no source recording was given")
+    ingest.run(ws, cfg, src, force=force, log=log)
+
+
+def _slam(ws, cfg, src, force, log):
+    from pipeline.stages import slam
+    slam.run(ws, cfg, force=force, log=log)
+
+
+def _mesh(ws, cfg, src, force, log):
+    from pipeline.stages import mesh
+    mesh.run(ws, cfg, force=force, log=log)
+
+
+def _eval(ws, cfg, src, force, log):
+    from pipeline.stages import evaluate
+    evaluate.run(ws, cfg, force=force, log=log)
+
+
+# Stage name -> callable(ws, cfg, src, force, log). A stage not listed here is not built yet and
+# is skipped by the chain with a note.
+STAGE_RUNNERS: dict[str, Callable] = {
+    "ingest": _ingest,
+    "slam": _slam,
+    "mesh": _mesh,
+    "eval": _eval,
+}
+
+
+@dataclass(frozen=True)
+class ChainResult:
+    ran: tuple[str, ...]          # stages called (each may have skipped itself as current)
+    not_built: tuple[str, ...]    # stages in the range that this version does not have
+
+
+def stage_range(start: str | None, stop: str | None) -> tuple[str, ...]:
+    """The stages from ``start`` to ``stop`` inclusive, in chain order."""
+    for name in (start, stop):
+        if name is not None and name not in STAGES:
+            raise PipelineError(f"unknown stage {name!r} (stages: {', '.join(STAGES)})")
+    i = STAGES.index(start) if start else 0
+    j = STAGES.index(stop) if stop else len(STAGES) - 1
+    if i > j:
+        raise PipelineError(f"--from {start} comes after --to {stop}")
+    return STAGES[i:j + 1]
+
+
+def run_chain(ws: Workspace, cfg, src: Path | None = None, start: str | None = None,
+              stop: str | None = None, force: bool = False,
+              echo: Callable[[str], None] = print) -> ChainResult:
+    """Run the stages from ``start`` to ``stop`` on ``ws`` with config ``cfg``."""
+    ran, missing = [], []
+    for name in stage_range(start, stop):
+        runner = STAGE_RUNNERS.get(name)
+        if runner is None:
+            missing.append(name)
+            echo(f"run: {name} is not built in this version; skipped")
+            continue
+        echo(f"run: {name}")
+        runner(ws, cfg, src, force, stage_logger(ws.log_path(name)))
+        ran.append(name)
+    return ChainResult(tuple(ran), tuple(missing))
