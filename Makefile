@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
-.PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam clean
+.PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam bench-pipeline clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -26,10 +26,7 @@ test:
 
 demo:
 	@[ -d demo/scene ] || $(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240
-	$(BIN)/spslam-pipeline ingest demo/scene demo/ws --recipe synthetic
-	$(BIN)/spslam-pipeline slam demo/ws
-	$(BIN)/spslam-pipeline mesh demo/ws
-	$(BIN)/spslam-pipeline eval demo/ws --gt-mesh demo/scene/mesh.ply
+	$(BIN)/spslam-pipeline run demo/scene demo/ws --recipe synthetic --gt-mesh demo/scene/mesh.ply
 	$(BIN)/spslam-pipeline status demo/ws
 	@echo "report: demo/ws/eval/report.html"
 
@@ -39,10 +36,13 @@ bench-ingest:
 bench-slam:
 	$(BIN)/python bench/bench_slam.py
 
-bench-quick:
-	$(BIN)/python bench/bench_slam.py --quick
+bench-pipeline:
+	$(BIN)/python bench/bench_pipeline.py
 
-bench: bench-ingest bench-slam
+bench-quick:
+	$(BIN)/python bench/bench_pipeline.py --quick
+
+bench: bench-ingest bench-pipeline
 
 clean:
 	rm -rf demo .pytest_cache

@@ -177,10 +177,14 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
               help="Last stage to run (default: eval).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
               help="Torch device (default: the config's, normally cpu).")
+@click.option("--gt-traj", type=click.Path(path_type=Path), default=None,
+              help="Ground-truth trajectory for eval (TUM; default: the scan's).")
+@click.option("--gt-mesh", type=click.Path(path_type=Path), default=None,
+              help="Ground-truth mesh for eval's reconstruction metrics.")
 @recipe_opt
 @set_opt
 @force_opt
-def run_cmd(paths, start, stop, device, recipe, sets, force) -> None:
+def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, recipe, sets, force) -> None:
     """Run the stage chain ingest -> slam -> refine -> mesh -> texture -> eval on recording SRC
     into workspace WS, skipping stages that are up to date. SRC may be left out with --from after
     ingest."""
@@ -199,7 +203,8 @@ def run_cmd(paths, start, stop, device, recipe, sets, force) -> None:
                                    "ingest")
         start = "slam"  # the workspace's scan is already ingested
     save_config(workspace, cfg)
-    run_chain(workspace, cfg, src=src, start=start, stop=stop, force=force, echo=click.echo)
+    run_chain(workspace, cfg, src=src, start=start, stop=stop, force=force, echo=click.echo,
+              gt_traj=gt_traj, gt_mesh=gt_mesh)
     if (stop or "eval") == "eval" and workspace.artifact("eval", "report_html").exists():
         click.echo(f"run: report at {workspace.artifact('eval', 'report_html')}")
 

@@ -15,29 +15,30 @@ from pipeline.progress import stage_logger
 from pipeline.workspace import STAGES, Workspace
 
 
-def _ingest(ws, cfg, src, force, log):
+def _ingest(ws, cfg, src, force, log, **_):
     from pipeline.stages import ingest
     if src is None:
         raise PipelineError("the chain starts at ingest but no source recording was given")
     ingest.run(ws, cfg, src, force=force, log=log)
 
 
-def _slam(ws, cfg, src, force, log):
+def _slam(ws, cfg, src, force, log, **_):
     from pipeline.stages import slam
     slam.run(ws, cfg, force=force, log=log)
 
 
-def _mesh(ws, cfg, src, force, log):
+def _mesh(ws, cfg, src, force, log, **_):
     from pipeline.stages import mesh
     mesh.run(ws, cfg, force=force, log=log)
 
 
-def _eval(ws, cfg, src, force, log):
+def _eval(ws, cfg, src, force, log, gt_traj=None, gt_mesh=None, **_):
     from pipeline.stages import evaluate
-    evaluate.run(ws, cfg, force=force, log=log)
+    evaluate.run(ws, cfg, gt_traj=gt_traj, gt_mesh=gt_mesh, force=force, log=log)
 
 
-# Stage name -> callable(ws, cfg, src, force, log). A stage not listed here is not built yet and
+# Stage name -> callable(ws, cfg, src, force, log, **extra); extra holds the eval stage's
+# ground-truth options (gt_traj, gt_mesh), ignored by the other stages. A stage not listed here is not built yet and
 # is skipped by the chain with a note.
 STAGE_RUNNERS: dict[str, Callable] = {
     "ingest": _ingest,
@@ -67,8 +68,10 @@ def stage_range(start: str | None, stop: str | None) -> tuple[str, ...]:
 
 def run_chain(ws: Workspace, cfg, src: Path | None = None, start: str | None = None,
               stop: str | None = None, force: bool = False,
-              echo: Callable[[str], None] = print) -> ChainResult:
-    """Run the stages from ``start`` to ``stop`` on ``ws`` with config ``cfg``."""
+              echo: Callable[[str], None] = print, gt_traj: Path | None = None,
+              gt_mesh: Path | None = None) -> ChainResult:
+    """Run the stages from ``start`` to ``stop`` on ``ws`` with config ``cfg``; ``gt_traj`` /
+    ``gt_mesh`` go to the eval stage (default: the ground truth the scan carries)."""
     ran, missing = [], []
     for name in stage_range(start, stop):
         runner = STAGE_RUNNERS.get(name)
@@ -77,6 +80,7 @@ def run_chain(ws: Workspace, cfg, src: Path | None = None, start: str | None = N
             echo(f"run: {name} is not built in this version; skipped")
             continue
         echo(f"run: {name}")
-        runner(ws, cfg, src, force, stage_logger(ws.log_path(name)))
+        runner(ws, cfg, src, force, stage_logger(ws.log_path(name)), gt_traj=gt_traj,
+               gt_mesh=gt_mesh)
         ran.append(name)
     return ChainResult(tuple(ran), tuple(missing))

@@ -133,6 +133,9 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
         wall = time.perf_counter() - t0
         summary = _write_outputs(tmp, slam, timestamps)
         summary["loop_s"] = round(wall, 2)
+        if slam.device.type == "cuda":  # peak of this process's allocations on the device, MiB
+            summary["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(slam.device) / 2**20,
+                                           1)
         write_provenance(tmp / ARTIFACTS["slam"]["provenance"],
                          provenance("slam", scfg, inputs, key, {"summary": summary}))
         return summary

@@ -22,14 +22,17 @@ def _ended(ws):
 def test_run_chain_then_rerun_does_nothing(tmp_path, capsys):
     scene = tiny_scene(tmp_path, frames=6)
     ws = tmp_path / "ws"
-    code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic", *_sets())
+    code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic",
+                             "--gt-mesh", scene / "mesh.ply", *_sets())
     assert code == 0, err
     first = _ended(ws)
+    metrics = json.loads((ws / "eval" / "metrics.json").read_text())
+    assert metrics["reconstruction"] is not None and metrics["ate"]["matched"] == 6
     for stage in ("ingest", "slam", "mesh", "eval"):
         assert first[stage][0] == "done", (stage, first)
     assert (ws / "eval" / "report.html").exists()
     # the workspace alone: ingest is done, so the chain starts after it; nothing is rerun
-    code, out, err = run_cli(capsys, "run", ws)
+    code, out, err = run_cli(capsys, "run", ws, "--gt-mesh", scene / "mesh.ply")
     assert code == 0, err
     assert _ended(ws) == first
 

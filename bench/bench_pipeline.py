@@ -1,0 +1,121 @@
+"""Whole-pipeline benchmark (`make bench`): the stage chain on generated scenes and real data.
+
+For each case: generate the scene (cached under ``bench/cache/``), then run the whole chain
+(``spslam-pipeline run``: ingest -> slam -> refine -> mesh -> texture -> eval, the stages this
+version has) in a fresh workspace, with the scene's ground-truth mesh when there is one. The
+numbers are read back from the eval stage's ``metrics.json`` and the manifest, the same files a
+user gets. Results go to ``bench/results/<date>-<host>.json`` and a Markdown table beside it.
+
+Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by several times.
+
+    python bench/bench_pipeline.py             # 300-frame 640x480 clean and noisy + 7-Scenes
+    python bench/bench_pipeline.py --quick     # 60 frames at 320x240, minutes
+    python bench/bench_pipeline.py --case clean --set tracking.iters=4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+
+from bench_slam import _cases, _source  # noqa: E402
+
+from pipeline.recipes import load_recipe  # noqa: E402
+from pipeline.runner import run_chain  # noqa: E402
+from pipeline.workspace import Workspace  # noqa: E402
+
+COLUMNS = [("case", "case"), ("frames", "frames"), ("ATE cm", "ate_rmse_cm"), ("F1 %", "f1"),
+           ("acc %", "accuracy"), ("comp %", "completion"), ("acc cm", "accuracy_cm"),
+           ("comp cm", "completion_cm"), ("fps", "average_fps"), ("track fps", "tracking_fps"),
+           ("track ms/it", "track_ms_per_iter"), ("map ms/it", "map_ms_per_iter"),
+           ("peak RSS MB", "peak_rss_mb"), ("model MB", "model_mb"), ("total s", "total_s")]
+
+
+def _recon(rec: dict | None) -> dict:
+    """The reconstruction headline from eval's metrics (empty where there was no GT mesh)."""
+    if not rec:
+        return {}
+    names = {"f1": "f1_pct", "accuracy": "accuracy_ratio_pct",
+             "completion": "completion_ratio_pct", "accuracy_cm": "accuracy_cm",
+             "completion_cm": "completion_cm"}
+    return {k: None if rec.get(v) is None else round(rec[v], 2) for k, v in names.items()}
+
+
+def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
+    src = _source(name, case, cache)
+    if src is None:
+        return {"case": name, "skipped": "source not present"}
+    root = work / name
+    shutil.rmtree(root, ignore_errors=True)
+    ws = Workspace(root)
+    cfg = load_recipe(case["recipe"], sets)
+    gt_mesh = src / "mesh.ply" if (src / "mesh.ply").is_file() else None
+    t0 = time.perf_counter()
+    chain = run_chain(ws, cfg, src=src, gt_mesh=gt_mesh, echo=print)
+    total = time.perf_counter() - t0
+    m = json.loads(ws.artifact("eval", "metrics").read_text())
+    run = m["run"]
+    row = {"case": name, "recipe": case["recipe"], "overrides": sets, "frames": run["frames"],
+           "ate_rmse_cm": round(100 * m["ate"]["rmse"], 3) if m.get("ate") else None,
+           **_recon(m.get("reconstruction")),
+           **{k: run.get(k) for k in ("average_fps", "tracking_fps", "track_ms_per_iter",
+                                      "map_ms_per_iter", "peak_rss_mb", "peak_gpu_mb",
+                                      "model_mb", "device")},
+           "stage_wall_s": {k: v["wall_s"] for k, v in run.get("stages", {}).items()},
+           "not_built": list(chain.not_built), "total_s": round(total, 1)}
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| " + " | ".join(h for h, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for r in rows:
+        if "skipped" in r:
+            out.append(f"| {r['case']} | skipped: {r['skipped']} |" + " |" * (len(COLUMNS) - 2))
+            continue
+        out.append("| " + " | ".join("" if r.get(k) is None else str(r[k]) for _, k in COLUMNS)
+                   + " |")
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="60 frames at 320x240")
+    ap.add_argument("--case", action="append", help="run only these cases (repeatable)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="config override")
+    ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--keep", action="store_true", help="keep the workspaces in bench/work")
+    args = ap.parse_args()
+    cases = _cases(args.quick)
+    names = args.case or list(cases)
+    work = HERE / "work" / "pipeline"
+    rows = []
+    for name in names:
+        rows.append(run_case(name, cases[name], args.sets, HERE / "cache", work))
+        print(json.dumps(rows[-1]), flush=True)
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    stamp = time.strftime("%Y-%m-%d")
+    tag = "-quick" if args.quick else ""
+    tag += "".join(f"-{n}" for n in names) if args.case else ""
+    args.out.mkdir(parents=True, exist_ok=True)
+    base = args.out / f"{stamp}-{platform.node()}{tag}"
+    report = {"benchmark": "pipeline", "date": stamp, "host": platform.node(),
+              "quick": args.quick, "results": rows}
+    base.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
+    base.with_suffix(".md").write_text(table(rows))
+    print(table(rows))
+    print(f"written to {base}.json / .md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
