@@ -15,9 +15,7 @@ Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by 
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import shutil
 import sys
 import time
@@ -27,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from bench_slam import _cases, _source  # noqa: E402
+from benchlib import bench_main, source  # noqa: E402
 
 from pipeline.recipes import load_recipe  # noqa: E402
 from pipeline.runner import run_chain  # noqa: E402
@@ -51,7 +49,7 @@ def _recon(rec: dict | None) -> dict:
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
-    src = _source(name, case, cache)
+    src = source(name, case, cache)
     if src is None:
         return {"case": name, "skipped": "source not present"}
     root = work / name
@@ -87,34 +85,7 @@ def table(rows: list[dict]) -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="60 frames at 320x240")
-    ap.add_argument("--case", action="append", help="run only these cases (repeatable)")
-    ap.add_argument("--set", dest="sets", action="append", default=[], help="config override")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
-    ap.add_argument("--keep", action="store_true", help="keep the workspaces in bench/work")
-    args = ap.parse_args()
-    cases = _cases(args.quick)
-    names = args.case or list(cases)
-    work = HERE / "work" / "pipeline"
-    rows = []
-    for name in names:
-        rows.append(run_case(name, cases[name], args.sets, HERE / "cache", work))
-        print(json.dumps(rows[-1]), flush=True)
-    if not args.keep:
-        shutil.rmtree(work, ignore_errors=True)
-    stamp = time.strftime("%Y-%m-%d")
-    tag = "-quick" if args.quick else ""
-    tag += "".join(f"-{n}" for n in names) if args.case else ""
-    args.out.mkdir(parents=True, exist_ok=True)
-    base = args.out / f"{stamp}-{platform.node()}{tag}"
-    report = {"benchmark": "pipeline", "date": stamp, "host": platform.node(),
-              "quick": args.quick, "results": rows}
-    base.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-    base.with_suffix(".md").write_text(table(rows))
-    print(table(rows))
-    print(f"written to {base}.json / .md")
-    return 0
+    return bench_main(__doc__, "pipeline", "", run_case, table)
 
 
 if __name__ == "__main__":

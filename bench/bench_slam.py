@@ -14,50 +14,28 @@ Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by 
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
 import resource
-import shutil
+import sys
 import time
 from pathlib import Path
 
-from pipeline.mcap_io import ScanReader
-from pipeline.recipes import load_recipe
-from pipeline.stages import ingest, slam
-from pipeline.synth import SynthOptions, generate
-from pipeline.trajectory import read_tum
-from pipeline.workspace import Workspace
-from spslam.metrics import ate
-
 HERE = Path(__file__).resolve().parent
-SHARED = HERE.parent.parent / "shared" / "data"
+sys.path.insert(0, str(HERE.parent))
 
+from pipeline.mcap_io import ScanReader  # noqa: E402
+from pipeline.recipes import load_recipe  # noqa: E402
+from pipeline.stages import ingest, slam  # noqa: E402
+from pipeline.trajectory import read_tum  # noqa: E402
+from pipeline.workspace import Workspace  # noqa: E402
+from spslam.metrics import ate  # noqa: E402
 
-def _cases(quick: bool) -> dict[str, dict]:
-    n, w, h = (60, 320, 240) if quick else (300, 640, 480)
-    return {
-        "clean": {"synth": SynthOptions(frames=n, width=w, height=h, noise=False),
-                  "recipe": "synthetic"},
-        "noisy": {"synth": SynthOptions(frames=n, width=w, height=h, noise=True),
-                  "recipe": "synthetic"},
-        "7scenes-redkitchen": {"source": SHARED / "7scenes-redkitchen-150-199",
-                               "recipe": "7scenes"},
-    }
+sys.path.insert(0, str(HERE))
 
-
-def _source(name: str, case: dict, cache: Path) -> Path | None:
-    if "source" in case:
-        return case["source"] if case["source"].is_dir() else None
-    o = case["synth"]
-    path = cache / f"{name}-{o.frames}-{o.width}x{o.height}"
-    if not path.exists():
-        generate(path, o)
-    return path
+from benchlib import bench_main, source  # noqa: E402
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
-    src = _source(name, case, cache)
+    src = source(name, case, cache)
     if src is None:
         return {"case": name, "skipped": "source not present"}
     ws = Workspace(work / name)
@@ -93,34 +71,7 @@ def _table(rows: list[dict]) -> str:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="60 frames at 320x240")
-    ap.add_argument("--case", action="append", help="run only these cases (repeatable)")
-    ap.add_argument("--set", dest="sets", action="append", default=[], help="config override")
-    ap.add_argument("--out", type=Path, default=HERE / "results")
-    ap.add_argument("--keep", action="store_true", help="keep the workspaces in bench/work")
-    args = ap.parse_args()
-    cases = _cases(args.quick)
-    names = args.case or list(cases)
-    work = HERE / "work"
-    rows = []
-    for name in names:
-        rows.append(run_case(name, cases[name], args.sets, HERE / "cache", work))
-        print(json.dumps(rows[-1]), flush=True)
-    if not args.keep:
-        shutil.rmtree(work, ignore_errors=True)
-    stamp = time.strftime("%Y-%m-%d")
-    args.out.mkdir(parents=True, exist_ok=True)
-    tag = "-quick" if args.quick else ""
-    tag += "".join(f"-{n}" for n in names) if args.case else ""
-    base = args.out / f"slam{tag}-{stamp}-{platform.node()}"
-    report = {"benchmark": "slam", "date": stamp, "host": platform.node(), "quick": args.quick,
-              "results": rows}
-    base.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-    base.with_suffix(".md").write_text(_table(rows))
-    print(_table(rows))
-    print(f"written to {base}.json / .md")
-    return 0
+    return bench_main(__doc__, "slam", "slam-", run_case, _table)
 
 
 if __name__ == "__main__":
