@@ -149,10 +149,41 @@ def metric_rows(data: dict, prefix: str = "") -> list[tuple[str, str]]:
     return rows
 
 
+# The headline rows: (label with unit, section, key, scale to the unit).
+_SUMMARY = (
+    ("ATE RMSE [cm]", "ate", "rmse", 100.0), ("ATE max [cm]", "ate", "max", 100.0),
+    ("RPE translation RMSE [cm]", "rpe", "trans_rmse", 100.0),
+    ("RPE rotation RMSE [deg]", "rpe", "rot_rmse", 1.0),
+    ("F1 [%]", "reconstruction", "f1_pct", 1.0),
+    ("accuracy [cm]", "reconstruction", "accuracy_cm", 1.0),
+    ("completion [cm]", "reconstruction", "completion_cm", 1.0),
+    ("accuracy within threshold [%]", "reconstruction", "accuracy_ratio_pct", 1.0),
+    ("completion within threshold [%]", "reconstruction", "completion_ratio_pct", 1.0),
+    ("depth L1 [cm]", "rendering", "depth_l1_cm", 1.0), ("PSNR [dB]", "rendering", "psnr_db", 1.0),
+    ("average fps [frames/s]", "run", "average_fps", 1.0),
+    ("tracking fps [frames/s]", "run", "tracking_fps", 1.0),
+    ("tracking [ms/iteration]", "run", "track_ms_per_iter", 1.0),
+    ("mapping [ms/iteration]", "run", "map_ms_per_iter", 1.0),
+    ("model size [MB]", "run", "model_mb", 1.0), ("peak RSS [MiB]", "run", "peak_rss_mb", 1.0),
+    ("peak GPU memory [MiB]", "run", "peak_gpu_mb", 1.0),
+)
+
+
+def summary_rows(metrics: dict) -> list[tuple[str, str]]:
+    """The headline numbers with their units, those that were measured."""
+    rows = []
+    for label, section, key, scale in _SUMMARY:
+        v = (metrics.get(section) or {}).get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            rows.append((label, _fmt(float(v) * scale)))
+    return rows
+
+
 def _sections(metrics: dict) -> list[tuple[str, list[tuple[str, str]]]]:
     skip = {"series"}
     out = [(k, metric_rows(v)) for k, v in metrics.items() if isinstance(v, dict) and k not in skip]
-    top = [(k, _fmt(v)) for k, v in metrics.items() if not isinstance(v, (dict, list))]
+    top = summary_rows(metrics) + [(k, _fmt(v)) for k, v in metrics.items()
+                                   if not isinstance(v, (dict, list)) and k != "schema"]
     return ([("summary", top)] if top else []) + out
 
 

@@ -114,6 +114,10 @@ class TrackingConfig:
     """Mt: pixels sampled per tracking iteration."""
     iters: int = 6
     """It: tracking iterations per frame."""
+    iters_no_velocity: int = 0
+    """Iterations for a frame tracked without a velocity prediction (frame 1, or every frame when
+    const_velocity is off, whichever is larger with ``iters``): it starts from the previous pose,
+    and Adam's steps of about lr per iteration need more of them to cover a whole frame's motion."""
     lr_rot: float = 0.001
     """Adam learning rate of the rotation quaternion."""
     lr_trans: float = 0.002

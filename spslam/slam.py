@@ -3,8 +3,9 @@
 For every frame ``k``:
 
 1. **Tracking.** Frame 0 is the identity. Later frames start from a constant-velocity prediction
-   and are tracked against the frozen field (:mod:`spslam.tracking`). With ``tracking.enabled``
-   false the ground-truth pose is used instead (mapping-only runs).
+   and are tracked against the frozen field (:mod:`spslam.tracking`); frame 1, which has no
+   velocity yet, starts from frame 0's pose with ``tracking.iters_no_velocity`` iterations. With
+   ``tracking.enabled`` false the ground-truth pose is used instead (mapping-only runs).
 2. **Encoding and fusion.** The depth is back-projected with the tracked pose, encoded by the
    point encoder at voxel corners and fused into the global sparse volume.
 3. **Pixel database.** ``Mk`` random pixels of the frame are stored.
@@ -116,10 +117,11 @@ class SpSlam:
             return matrix_to_pose7(gt_pose.to(self.device, torch.float64)).float(), float("nan"), 0
         if k == 0:
             return torch.tensor(IDENTITY7, device=self.device), float("nan"), 0
-        init = self.poses[k - 1]
+        init, iters = self.poses[k - 1], max(tc.iters, tc.iters_no_velocity)
         if tc.const_velocity and k >= 2:
-            init = constant_velocity(self.poses[k - 2], self.poses[k - 1])
-        res = track_frame(self.field, rgb.float() / 255.0, depth, self.K, init, self.cfg, self.gen)
+            init, iters = constant_velocity(self.poses[k - 2], self.poses[k - 1]), tc.iters
+        res = track_frame(self.field, rgb.float() / 255.0, depth, self.K, init, self.cfg, self.gen,
+                          iters=iters)
         return res.pose, res.loss, len(res.losses)
 
     def _add_covis_points(self, k: int) -> None:

@@ -9,6 +9,7 @@ pose receives gradients: the map is frozen.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -72,18 +73,34 @@ def frame_loss(field, uv: Tensor, pose: Tensor, K: Tensor, rgb: Tensor, depth: T
     return loss
 
 
+@contextlib.contextmanager
+def frozen(module: torch.nn.Module):
+    """Turn off ``requires_grad`` of the module's parameters inside the block (restored after),
+    so backward passes compute no parameter gradients at all, not just leave them unused."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield module
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
 def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg: Config,
-                gen: torch.Generator) -> TrackResult:
+                gen: torch.Generator, iters: int | None = None) -> TrackResult:
     """Track one frame.
 
     Args:
         field: the scene field (frozen here).
         rgb: (H, W, 3) float in [0, 1]; depth: (H, W) metres (0 = invalid).
         K: (3, 3); init: (7,) starting pose; gen: CPU generator for pixel and sample draws.
+        iters: iterations (default ``cfg.tracking.iters``).
     """
     tc = cfg.tracking
+    iters = tc.iters if iters is None else iters
     sampler = PixelSampler(depth, cfg.volume.min_depth, cfg.volume.max_depth)
-    if len(sampler) == 0 or tc.iters <= 0:
+    if len(sampler) == 0 or iters <= 0:
         return TrackResult(init.detach().clone(), float("nan"), [])
     trans = init[:3].detach().clone().requires_grad_(True)
     quat = init[3:].detach().clone().requires_grad_(True)
@@ -91,18 +108,19 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
                             {"params": [trans], "lr": tc.lr_trans}])
     best_loss, best_pose, losses = float("inf"), init.detach().clone(), []
     uv = sampler.sample(tc.pixels, gen)
-    for it in range(tc.iters):
-        if tc.resample and it > 0:
-            uv = sampler.sample(tc.pixels, gen)
-        pose = torch.cat([trans, quat])
-        loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
-        value = float(loss.detach())
-        losses.append(value)
-        if value < best_loss:
-            best_loss, best_pose = value, pose.detach().clone()
-        opt.zero_grad(set_to_none=True)
-        loss.backward(inputs=[trans, quat])
-        opt.step()
+    with frozen(field):
+        for it in range(iters):
+            if tc.resample and it > 0:
+                uv = sampler.sample(tc.pixels, gen)
+            pose = torch.cat([trans, quat])
+            loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
+            value = float(loss.detach())
+            losses.append(value)
+            if value < best_loss:
+                best_loss, best_pose = value, pose.detach().clone()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
     q = best_pose[3:] / best_pose[3:].norm()
     best_pose = torch.cat([best_pose[:3], torch.where(q[3] < 0, -q, q)])
     return TrackResult(best_pose, best_loss, losses)

@@ -328,6 +328,8 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
                            cfg.eval, cams, seed=cfg.seed)
         metrics["inputs"].update(estimate_from=src, gt_traj_from="argument" if "gt_traj" in user
                                  else ("scan" if has_gt else None))
+        if "gt_traj" not in user and has_gt:  # where it lies once the stage is in place
+            metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
         metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
         metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info)

@@ -127,6 +127,7 @@ def test_workspace_mode(tmp_path):
     assert m["ate"]["matched"] == 6 and m["ate"]["rmse"] < 0.05
     assert m["inputs"]["estimate_from"] == "slam" and m["inputs"]["gt_traj_from"] == "scan"
     assert (out / ARTIFACTS["eval"]["gt_trajectory"]).is_file()
+    assert m["inputs"]["gt_traj"] == str(out / ARTIFACTS["eval"]["gt_trajectory"])
     run = m["run"]
     assert set(run["stages"]) >= {"ingest", "slam"} and run["stages"]["slam"]["wall_s"] > 0
     assert run["frames"] == 6 and run["track_ms_per_iter"] > 0 and run["map_ms_per_iter"] > 0

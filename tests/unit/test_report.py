@@ -48,3 +48,11 @@ def test_report_is_self_contained(tmp_path):
 def test_metric_rows_flatten_and_format():
     rows = metric_rows({"a": {"b": 1.23456789, "c": None, "d": [1, 2]}, "e": float("nan")})
     assert rows == [("a.b", "1.23457"), ("a.c", "n/a"), ("e", "n/a")]
+
+
+def test_summary_rows_have_units_and_skip_missing():
+    from pipeline.report import summary_rows
+
+    rows = dict(summary_rows({"ate": {"rmse": 0.0123, "max": 0.05}, "reconstruction": None,
+                              "run": {"average_fps": 1.5, "peak_gpu_mb": None}}))
+    assert rows == {"ATE RMSE [cm]": "1.23", "ATE max [cm]": "5", "average fps [frames/s]": "1.5"}

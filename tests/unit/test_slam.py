@@ -48,13 +48,16 @@ def _run(frames, K, extra=(), n=None):
 
 def test_loop_records_every_frame_and_maps_on_schedule(frames):
     seq, K = frames
-    slam = _run(seq, K)
+    slam = _run(seq, K, ["tracking.iters_no_velocity=5"])
     assert slam.num_frames == 6
     assert torch.allclose(slam.poses_matrix()[0], torch.eye(4))
     mapped = [s.frame for s in slam.stats if s.map_iters > 0]
     assert mapped == [0, 5]
     assert slam.stats[0].map_iters == 3 and slam.stats[5].map_iters == 2
-    assert all(s.track_iters == 2 for s in slam.stats[1:])
+    # frame 1 has no velocity to start from: it gets tracking.iters_no_velocity iterations
+    tc = slam.cfg.tracking
+    assert slam.stats[1].track_iters == max(tc.iters, tc.iters_no_velocity)
+    assert all(s.track_iters == 2 for s in slam.stats[2:])
     assert slam.field.volume.num_voxels > 0
 
 
@@ -116,3 +119,21 @@ def test_mapping_pose_optimisation_switch(frames, optimise):
     # frame 5 is a mapping step: with the switch on, it moves the poses of frames 1..4
     assert torch.equal(final[0], tracked[0])
     assert torch.equal(final[1:5], tracked[1:5]) is not optimise
+
+
+def test_tracking_computes_no_map_gradients(frames):
+    """Tracking optimises the pose only: the field's parameters get no gradient and keep
+    requires_grad afterwards (mapping needs it)."""
+    from spslam.tracking import track_frame
+
+    seq, K = frames
+    slam = _run(seq, K, n=3)
+    params = list(slam.field.parameters())
+    for p in params:
+        p.grad = None  # mapping leaves its last gradients
+    assert params and all(p.requires_grad for p in params)
+    rgb, depth, _ = seq[3]
+    res = track_frame(slam.field, rgb.float() / 255, depth, slam.K, slam.poses[-1], slam.cfg,
+                      torch.Generator().manual_seed(0), iters=3)
+    assert len(res.losses) == 3 and torch.isfinite(res.pose).all()
+    assert all(p.requires_grad and p.grad is None for p in params)
