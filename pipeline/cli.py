@@ -216,6 +216,26 @@ def status(ws: Path) -> None:
         click.echo(f"{r['stage']:<8} {r['status']:<12} {r['key']:<13} {wall:>8}  {tail}")
 
 
+@cli.command()
+@click.argument("scans", type=click.Path(path_type=Path))
+@click.option("--out", "root", required=True, type=click.Path(path_type=Path),
+              help="Root folder: one workspace ROOT/<name> per scan, and the batch summary.")
+@click.option("--scheduler", default="local", show_default=True, metavar="local|ADDRESS|slurm",
+              help="An embedded local cluster, a running Dask scheduler (tcp://host:port), or "
+                   "SLURM jobs (dask-jobqueue, settings from the batch file).")
+def batch(scans: Path, root: Path, scheduler: str) -> None:
+    """Run every scan listed in SCANS (YAML) through the stage chain on a Dask cluster."""
+    from pipeline.batch import ScanFailed, run_batch
+    from pipeline.batch_spec import load_batch
+
+    rows = run_batch(load_batch(scans), root, scheduler, echo=click.echo)
+    failed = [r["name"] for r in rows if r["status"] != "done"]
+    click.echo(f"batch: {len(rows) - len(failed)} of {len(rows)} scans done; summary in "
+               f"{root / 'batch_summary.md'}")
+    if failed:
+        raise ScanFailed(f"{scans}: {len(failed)} scan(s) failed: {', '.join(failed)}")
+
+
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
     return f"warning: {message}\n"
 

@@ -31,3 +31,11 @@ class StageError(PipelineError):
 
 class RecipeError(PipelineError):
     """A recipe file is missing, unparsable, or names an unknown key."""
+
+
+class BatchError(PipelineError):
+    """A batch file is missing, unparsable or invalid, or its cluster cannot be reached."""
+
+
+class ArchiveError(PipelineError):
+    """An archive is unsafe, damaged or inconsistent, or a rerun does not reproduce it."""

@@ -1,0 +1,172 @@
+"""``spslam-pipeline batch``: many scans on a Dask distributed cluster, one workspace each.
+
+Each scan runs :func:`pipeline.runner.run_chain` in ``ROOT/<name>`` on a worker, so a rerun skips
+current stages and resumes interrupted ones through that workspace's manifest. A scan's chain is
+split into tasks by the resources its stages need: with ``device: cuda`` the stages that run the
+scene model on the device (slam, refine, mesh, texture, eval) form one task submitted with
+``resources={"GPU": 1}``; ingest stays a CPU task. Only plain data (the :class:`ScanSpec`, paths
+as strings) travels to the workers, which rebuild the config themselves.
+
+A scan's failure is recorded with its one-line error and the others go on; a failed task is tried
+again ``options.retries`` times (Dask ``retries=``). At the end ``ROOT/batch_summary.md`` and
+``ROOT/batch_summary.json`` list every scan's status, ATE and F1 (from ``eval/metrics.json``),
+time and error.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+from pipeline.batch_spec import BatchSpec, ScanSpec
+from pipeline.cluster import GPU, open_client
+from pipeline.errors import PipelineError
+from pipeline.workspace import Workspace, atomic_write_text
+
+# Stages that run the scene model on cfg.device; with cuda they need a GPU worker.
+DEVICE_STAGES = ("slam", "refine", "mesh", "texture", "eval")
+
+
+class ScanFailed(PipelineError):
+    """A scan's chain failed on a worker; the message is its one-line error."""
+
+
+def segments(stages: tuple[str, ...], device: str) -> list[tuple[tuple[str, ...], dict | None]]:
+    """Split a stage range into consecutive tasks of equal resource needs."""
+    out: list[tuple[list[str], dict | None]] = []
+    for stage in stages:
+        res = {GPU: 1} if device.startswith("cuda") and stage in DEVICE_STAGES else None
+        if out and out[-1][1] == res:
+            out[-1][0].append(stage)
+        else:
+            out.append(([stage], res))
+    return [(tuple(s), r) for s, r in out]
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e) if isinstance(e, PipelineError) else f"{type(e).__name__}: {e}"
+    return (text.strip().splitlines() or [type(e).__name__])[0]
+
+
+def read_metrics(ws: Workspace) -> dict:
+    """ATE (m) and F1 (%) from the workspace's eval metrics, when present."""
+    path = ws.artifact("eval", "metrics")
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    out = {}
+    if m.get("ate"):
+        out["ate_rmse_m"] = m["ate"].get("rmse")
+    if m.get("reconstruction"):
+        out["f1_pct"] = m["reconstruction"].get("f1_pct")
+    return out
+
+
+def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | None = None) -> dict:
+    """Worker task: run ``stages`` of one scan's chain in ``root/<name>``. Raises ScanFailed."""
+    from pipeline.progress import stage_logger
+    from pipeline.recipes import dump_config
+    from pipeline.runner import run_chain
+
+    t0 = time.perf_counter()
+    spec = ScanSpec(**scan)
+    ws = Workspace(Path(root) / spec.name)
+    try:
+        cfg = spec.config()
+        src = Path(spec.source)
+        if stages[0] == "ingest" and not src.exists():
+            raise ScanFailed(f"{src}: no such source recording")
+        ws.root.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(ws.config_path, dump_config(cfg))
+        run_chain(ws, cfg, src=src, start=stages[0], stop=stages[-1],
+                  echo=stage_logger(ws.log_path("batch"), echo=False))
+    except Exception as e:
+        raise ScanFailed(_one_line(e)) from None
+    wall = (prev or {}).get("wall_s", 0.0) + time.perf_counter() - t0
+    return {"wall_s": round(wall, 3), **read_metrics(ws)}
+
+
+def submit_scan(client, scan: ScanSpec, root: Path, retries: int):
+    """Submit a scan's tasks (chained by dependency); returns the future of the last one."""
+    device = scan.config().device
+    prev, tag = None, uuid.uuid4().hex[:8]
+    for stages, res in segments(scan.stages(), device):
+        prev = client.submit(run_segment, asdict(scan), str(root), stages, prev,
+                             key=f"{scan.name}-{stages[0]}-{tag}", retries=retries,
+                             resources=res, pure=False)
+    return prev
+
+
+def _row(scan: ScanSpec, root: Path, future) -> dict:
+    row = {"name": scan.name, "workspace": str(root / scan.name), "status": "done",
+           "ate_rmse_m": None, "f1_pct": None, "wall_s": None, "error": ""}
+    if future.status == "finished":
+        row.update(future.result())
+    else:
+        row.update(status="failed", error=_one_line(future.exception()))
+    return row
+
+
+def _running(client, futures) -> int:
+    keys = {f.key for f in futures}
+    try:
+        busy = client.processing()
+    except Exception:  # progress only: never fail the batch over it
+        return 0
+    return sum(1 for ks in busy.values() for k in ks if k in keys)
+
+
+def run_batch(spec: BatchSpec, root: Path, scheduler: str = "local",
+              echo: Callable[[str], None] = print) -> list[dict]:
+    """Run every scan of ``spec`` under ``root``; write and return the summary rows."""
+    from distributed import as_completed
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    needs_gpu = any(s.config().device.startswith("cuda") for s in spec.scans)
+    t0 = time.perf_counter()
+    with open_client(scheduler, spec, needs_gpu) as client:
+        echo(f"batch: {len(spec.scans)} scans on {scheduler}")
+        futures = {submit_scan(client, s, root, spec.retries): s for s in spec.scans}
+        rows: dict[str, dict] = {}
+        for fut in as_completed(futures):
+            scan = futures[fut]
+            rows[scan.name] = row = _row(scan, root, fut)
+            pending = [f for f in futures if futures[f].name not in rows]
+            done = sum(r["status"] == "done" for r in rows.values())
+            echo(f"batch: {scan.name} {row['status']}{': ' + row['error'] if row['error'] else ''}"
+                 f" | {done} done, {_running(client, pending)} running, "
+                 f"{len(rows) - done} failed, {len(spec.scans) - len(rows)} left")
+    ordered = [rows[s.name] for s in spec.scans]
+    write_summary(root, ordered, time.perf_counter() - t0)
+    return ordered
+
+
+def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
+    return "" if value is None else f"{value * scale:.{digits}f}"
+
+
+def summary_markdown(rows: list[dict], wall_s: float) -> str:
+    lines = [f"# Batch summary\n\n{sum(r['status'] == 'done' for r in rows)} of {len(rows)} "
+             f"scans done in {wall_s:.1f} s.\n",
+             "| scan | status | ATE RMSE (cm) | F1 (%) | time (s) | error |",
+             "|---|---|---:|---:|---:|---|"]
+    for r in rows:
+        err = r["error"].replace("|", "\\|")
+        lines.append(f"| {r['name']} | {r['status']} | {_fmt(r['ate_rmse_m'], 100)} | "
+                     f"{_fmt(r['f1_pct'])} | {_fmt(r['wall_s'], digits=1)} | {err} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(root: Path, rows: list[dict], wall_s: float) -> None:
+    """``ROOT/batch_summary.json`` and ``.md``, written atomically."""
+    data = {"scans": rows, "wall_s": round(wall_s, 3),
+            "done": sum(r["status"] == "done" for r in rows),
+            "failed": sum(r["status"] != "done" for r in rows)}
+    atomic_write_text(root / "batch_summary.json", json.dumps(data, indent=2) + "\n")
+    atomic_write_text(root / "batch_summary.md", summary_markdown(rows, wall_s))

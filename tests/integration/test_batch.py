@@ -1,0 +1,143 @@
+"""``spslam-pipeline batch``: scans on a local Dask cluster, failure isolation, a rerun that does
+no work, and an external ``dask scheduler`` / ``dask worker`` pair."""
+
+import json
+
+import yaml
+
+from tests.helpers import assert_one_line_error, run_cli, tiny_scene
+from tests.integration.test_run_chain import FAST
+
+
+def _stages(ws):
+    return json.loads((ws / "manifest.json").read_text())["stages"]
+
+
+def _batch_file(tmp_path, scans, **options):
+    path = tmp_path / "scans.yaml"
+    path.write_text(yaml.safe_dump({"options": options, "scans": scans}))
+    return path
+
+
+def _scan(name, source, **extra):
+    return {"name": name, "source": str(source), "recipe": "synthetic", "overrides": FAST, **extra}
+
+
+def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
+    good = [tiny_scene(tmp_path, frames=4, name=n) for n in ("a", "b")]
+    bad = tiny_scene(tmp_path, frames=4, name="c")
+    sorted((bad / "depth").iterdir())[1].write_bytes(b"not a png at all")
+    spec = _batch_file(tmp_path, [_scan("a", good[0]), _scan("b", good[1]), _scan("c", bad)],
+                       workers=2, retries=1)
+    root = tmp_path / "out"
+    code, out, err = run_cli(capsys, "batch", spec, "--out", root)
+    assert_one_line_error(code, err, "1 scan(s) failed", "c")
+    summary = json.loads((root / "batch_summary.json").read_text())
+    rows = {r["name"]: r for r in summary["scans"]}
+    assert [rows[n]["status"] for n in "abc"] == ["done", "done", "failed"]
+    assert "cannot decode image" in rows["c"]["error"] and rows["a"]["error"] == ""
+    assert rows["a"]["ate_rmse_m"] is not None and rows["a"]["wall_s"] > 0
+    md = (root / "batch_summary.md").read_text()
+    assert "| c | failed |" in md and "cannot decode image" in md
+    assert "2 done" in out
+    first = {n: _stages(root / n) for n in "ab"}
+    assert all(first[n][s]["status"] == "done" for n in "ab" for s in ("slam", "mesh", "eval"))
+    code, out, err = run_cli(capsys, "batch", spec, "--out", root)
+    assert code == 2
+    assert {n: _stages(root / n) for n in "ab"} == first  # the rerun did no work
+
+
+def test_batch_file_errors_name_the_file(tmp_path, capsys):
+    scene = tmp_path / "nowhere"
+    cases = [
+        ({"scans": [_scan("a", scene, colour="x")]}, "unknown key 'colour'"),
+        ({"scans": [{"name": "a"}]}, "missing 'source'"),
+        ({"scans": [_scan("a", scene), _scan("a", scene)]}, "appears twice"),
+        ({"scans": [_scan("a/b", scene)]}, "plain folder name"),
+        ({"scans": [_scan("a", scene, to="paint")]}, "unknown stage"),
+        ({"scans": [_scan("a", scene, overrides=["tracking.nope=1"])]}, "nope"),
+        ({"scans": [_scan("a", scene)], "options": {"retries": -1}}, "options.retries"),
+        ({"scans": []}, "non-empty list"),
+    ]
+    for data, needle in cases:
+        path = tmp_path / "bad.yaml"
+        path.write_text(yaml.safe_dump(data))
+        code, out, err = run_cli(capsys, "batch", path, "--out", tmp_path / "o")
+        assert_one_line_error(code, err, str(path), needle)
+    path.write_text(yaml.safe_dump({"scans": [_scan("a", scene)]}))
+    code, out, err = run_cli(capsys, "batch", path, "--out", tmp_path / "o",
+                             "--scheduler", "carrier-pigeon")
+    assert_one_line_error(code, err, "carrier-pigeon")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_for_workers(address: str, n: int, procs, timeout: float = 60.0) -> None:
+    import time
+
+    from distributed import Client
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        assert all(p.poll() is None for p in procs), "dask scheduler or worker exited early"
+        try:
+            with Client(address, timeout="2s") as c:
+                if len(c.scheduler_info()["workers"]) >= n:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.5)
+    raise AssertionError(f"no {n} worker(s) at {address} after {timeout} s")
+
+
+def test_batch_on_an_external_scheduler(tmp_path, capsys):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=str(repo), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    dask = [sys.executable, "-m", "dask"]
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [*dask, "scheduler", "--host", "127.0.0.1", "--port",
+             address.rsplit(":", 1)[1], "--no-dashboard"], env=env, cwd=repo,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        procs.append(subprocess.Popen(
+            [*dask, "worker", address, "--nthreads", "1",
+             "--nworkers", "1", "--no-dashboard"], env=env, cwd=repo,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        _wait_for_workers(address, 1, procs)
+        scene = tiny_scene(tmp_path, frames=4, name="x")
+        spec = _batch_file(tmp_path, [_scan("x", scene, to="slam")])
+        code, out, err = run_cli(capsys, "batch", spec, "--out", tmp_path / "out",
+                                 "--scheduler", address)
+        assert code == 0, err
+        assert _stages(tmp_path / "out" / "x")["slam"]["status"] == "done"
+        assert "1 of 1 scans done" in out
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_batch_reports_an_unreachable_scheduler(tmp_path, capsys):
+    spec = _batch_file(tmp_path, [_scan("x", tmp_path)])
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    code, out, err = run_cli(capsys, "batch", spec, "--out", tmp_path / "out",
+                             "--scheduler", address)
+    assert_one_line_error(code, err, address, "cannot reach")
