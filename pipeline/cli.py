@@ -236,6 +236,41 @@ def batch(scans: Path, root: Path, scheduler: str) -> None:
         raise ScanFailed(f"{scans}: {len(failed)} scan(s) failed: {', '.join(failed)}")
 
 
+@cli.command("archive")
+@click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.argument("out", type=click.Path(path_type=Path, dir_okay=False))
+def archive_cmd(ws: Path, out: Path) -> None:
+    """Pack workspace WS (input MCAP, done stages' outputs, config, manifest, versions,
+    SHA256SUMS) into one .tar.zst file OUT."""
+    from pipeline.archive import write_archive
+
+    info = write_archive(Workspace(ws), out)
+    click.echo(f"archive: {info.members} members ({', '.join(info.stages)}), "
+               f"{out.stat().st_size / 1e6:.2f} MB written to {out}")
+
+
+@cli.command()
+@click.argument("archive", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--rerun", "rerun_dir", type=click.Path(path_type=Path, file_okay=False),
+              default=None, help="Re-execute the archived stages in this new workspace and "
+                                 "compare the trajectory and metrics with the archived ones.")
+@click.option("--max-member-bytes", type=click.IntRange(min=1), default=None,
+              help="Refuse archive members larger than this (default 8 GiB).")
+def verify(archive: Path, rerun_dir: Path | None, max_member_bytes: int | None) -> None:
+    """Check ARCHIVE's hashes and manifest; with --rerun DIR, reproduce it."""
+    from pipeline.archive import verify_archive
+    from pipeline.archive_io import MAX_MEMBER_BYTES
+    from pipeline.reproduce import rerun_archive
+
+    limit = max_member_bytes or MAX_MEMBER_BYTES
+    info = verify_archive(archive, limit)
+    click.echo(f"verify: {archive}: {info.members} members, every hash and the manifest agree "
+               f"(stages {', '.join(info.stages)}; code {info.versions.get('code_version')})")
+    if rerun_dir is not None:
+        rerun_archive(archive, rerun_dir, limit, echo=click.echo)
+        click.echo(f"verify: the rerun in {rerun_dir} reproduces the archive")
+
+
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
     return f"warning: {message}\n"
 
