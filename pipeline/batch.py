@@ -91,15 +91,16 @@ def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | Non
     return {"wall_s": round(wall, 3), **read_metrics(ws)}
 
 
-def submit_scan(client, scan: ScanSpec, root: Path, retries: int):
-    """Submit a scan's tasks (chained by dependency); returns the future of the last one."""
+def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
+    """Submit a scan's tasks, each depending on the one before; returns their futures."""
     device = scan.config().device
-    prev, tag = None, uuid.uuid4().hex[:8]
+    futures, tag = [], uuid.uuid4().hex[:8]
     for stages, res in segments(scan.stages(), device):
-        prev = client.submit(run_segment, asdict(scan), str(root), stages, prev,
-                             key=f"{scan.name}-{stages[0]}-{tag}", retries=retries,
-                             resources=res, pure=False)
-    return prev
+        futures.append(client.submit(run_segment, asdict(scan), str(root), stages,
+                                     futures[-1] if futures else None,
+                                     key=f"{scan.name}-{stages[0]}-{tag}", retries=retries,
+                                     resources=res, pure=False))
+    return futures
 
 
 def _row(scan: ScanSpec, root: Path, future) -> dict:
@@ -107,13 +108,17 @@ def _row(scan: ScanSpec, root: Path, future) -> dict:
            "ate_rmse_m": None, "f1_pct": None, "wall_s": None, "error": ""}
     if future.status == "finished":
         row.update(future.result())
-    else:
-        row.update(status="failed", error=_one_line(future.exception()))
+        return row
+    try:
+        error = _one_line(future.exception()) if future.status == "error" else future.status
+    except Exception as e:  # a cancelled or lost task: its state is the error
+        error = _one_line(e)
+    row.update(status="failed", error=error)
     return row
 
 
-def _running(client, futures) -> int:
-    keys = {f.key for f in futures}
+def _running(client, tasks: list[list]) -> int:
+    keys = {f.key for futures in tasks for f in futures}
     try:
         busy = client.processing()
     except Exception:  # progress only: never fail the batch over it
@@ -132,12 +137,13 @@ def run_batch(spec: BatchSpec, root: Path, scheduler: str = "local",
     t0 = time.perf_counter()
     with open_client(scheduler, spec, needs_gpu) as client:
         echo(f"batch: {len(spec.scans)} scans on {scheduler}")
-        futures = {submit_scan(client, s, root, spec.retries): s for s in spec.scans}
+        tasks = {s.name: submit_scan(client, s, root, spec.retries) for s in spec.scans}
+        last = {fs[-1]: s for s, fs in zip(spec.scans, tasks.values())}
         rows: dict[str, dict] = {}
-        for fut in as_completed(futures):
-            scan = futures[fut]
+        for fut in as_completed(last):
+            scan = last[fut]
             rows[scan.name] = row = _row(scan, root, fut)
-            pending = [f for f in futures if futures[f].name not in rows]
+            pending = [fs for name, fs in tasks.items() if name not in rows]
             done = sum(r["status"] == "done" for r in rows.values())
             echo(f"batch: {scan.name} {row['status']}{': ' + row['error'] if row['error'] else ''}"
                  f" | {done} done, {_running(client, pending)} running, "
