@@ -54,3 +54,32 @@ def test_segments_put_device_stages_on_gpu_workers():
     assert segments(stages, "cpu") == [(stages, None)]
     assert segments(stages, "cuda") == [(("ingest",), None), (stages[1:], {"GPU": 1})]
     assert segments(("slam", "mesh"), "cuda:1") == [(("slam", "mesh"), {"GPU": 1})]
+
+
+class _RecordingClient:
+    """Stands in for distributed.Client: records what would be submitted."""
+
+    def __init__(self):
+        self.calls = []
+
+    def submit(self, fn, *args, **kwargs):
+        self.calls.append((args, kwargs))
+        return f"future-{len(self.calls)}"
+
+
+def test_cuda_scans_ask_for_the_gpu_resource(tmp_path):
+    from pipeline.batch import submit_scan
+    from pipeline.batch_spec import ScanSpec
+
+    client = _RecordingClient()
+    scan = ScanSpec("s", str(tmp_path), overrides=("device=cuda",))
+    futures = submit_scan(client, scan, tmp_path, retries=2)
+    assert futures == ["future-1", "future-2"]
+    (a1, k1), (a2, k2) = client.calls
+    assert a1[2] == ("ingest",) and k1["resources"] is None and a1[3] is None
+    assert a2[2][0] == "slam" and k2["resources"] == {"GPU": 1} and a2[3] == "future-1"
+    assert k1["retries"] == k2["retries"] == 2
+    assert isinstance(a1[0], dict) and a1[0]["name"] == "s"  # plain data travels
+    cpu = _RecordingClient()
+    submit_scan(cpu, ScanSpec("s", str(tmp_path)), tmp_path, retries=0)
+    assert [k["resources"] for _, k in cpu.calls] == [None]
