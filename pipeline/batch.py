@@ -126,10 +126,20 @@ def _running(client, tasks: list[list]) -> int:
     return sum(1 for ks in busy.values() for k in ks if k in keys)
 
 
+def _progress(client, tasks: dict, rows: dict) -> str:
+    pending = [fs for name, fs in tasks.items() if name not in rows]
+    done = sum(r["status"] == "done" for r in rows.values())
+    return (f"{done} done, {_running(client, pending)} running, {len(rows) - done} failed, "
+            f"{len(tasks) - len(rows)} left")
+
+
 def run_batch(spec: BatchSpec, root: Path, scheduler: str = "local",
               echo: Callable[[str], None] = print) -> list[dict]:
-    """Run every scan of ``spec`` under ``root``; write and return the summary rows."""
-    from distributed import as_completed
+    """Run every scan of ``spec`` under ``root``; write and return the summary rows.
+
+    Prints a line as each scan ends, and one every ``options.progress_every`` seconds while none
+    does."""
+    from distributed import wait
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -140,14 +150,20 @@ def run_batch(spec: BatchSpec, root: Path, scheduler: str = "local",
         tasks = {s.name: submit_scan(client, s, root, spec.retries) for s in spec.scans}
         last = {fs[-1]: s for s, fs in zip(spec.scans, tasks.values())}
         rows: dict[str, dict] = {}
-        for fut in as_completed(last):
-            scan = last[fut]
-            rows[scan.name] = row = _row(scan, root, fut)
-            pending = [fs for name, fs in tasks.items() if name not in rows]
-            done = sum(r["status"] == "done" for r in rows.values())
-            echo(f"batch: {scan.name} {row['status']}{': ' + row['error'] if row['error'] else ''}"
-                 f" | {done} done, {_running(client, pending)} running, "
-                 f"{len(rows) - done} failed, {len(spec.scans) - len(rows)} left")
+        while len(rows) < len(last):
+            open_ = [f for f, s in last.items() if s.name not in rows]
+            try:
+                finished = wait(open_, spec.progress_every, return_when="FIRST_COMPLETED").done
+            except TimeoutError:
+                finished = set()
+            for fut in finished:
+                scan = last[fut]
+                rows[scan.name] = row = _row(scan, root, fut)
+                tail = f": {row['error']}" if row["error"] else ""
+                echo(f"batch: {scan.name} {row['status']}{tail} | {_progress(client, tasks, rows)}")
+            if not finished:
+                echo(f"batch: {_progress(client, tasks, rows)} "
+                     f"({time.perf_counter() - t0:.0f} s)")
     ordered = [rows[s.name] for s in spec.scans]
     write_summary(root, ordered, time.perf_counter() - t0)
     return ordered

@@ -5,6 +5,7 @@ Layout::
     options:                  # all optional
       retries: 1              # extra tries of a failed task (Dask ``retries=``)
       workers: 2              # local cluster: worker processes (default: the CPU count)
+      progress_every: 60      # seconds between progress lines while no scan ends
       slurm:                  # --scheduler slurm: dask-jobqueue SLURMCluster settings
         queue: gpu
         account: myproject
@@ -44,7 +45,7 @@ from pipeline.recipes import load_recipe
 from pipeline.runner import stage_range
 
 TOP_KEYS = ("options", "scans")
-OPTION_KEYS = ("retries", "workers", "slurm")
+OPTION_KEYS = ("retries", "workers", "progress_every", "slurm")
 SCAN_KEYS = ("name", "source", "format", "recipe", "overrides", "from", "to")
 SLURM_KEYS = ("queue", "account", "cores", "memory", "walltime", "gpus", "jobs", "processes",
               "job_extra_directives", "job_script_prologue", "worker_extra_args",
@@ -77,6 +78,7 @@ class BatchSpec:
     scans: tuple[ScanSpec, ...]
     retries: int = 0
     workers: int | None = None
+    progress_every: int = 60
     slurm: dict = field(default_factory=dict)
 
 
@@ -161,4 +163,5 @@ def load_batch(path: str | Path) -> BatchSpec:
             raise _fail(path, f"scan name '{s.name}' appears twice")
         seen.add(s.name)
     return BatchSpec(path, specs, _int_option(path, opts, "retries", 0) or 0,
-                     _int_option(path, opts, "workers", 1), dict(slurm))
+                     _int_option(path, opts, "workers", 1),
+                     _int_option(path, opts, "progress_every", 1) or 60, dict(slurm))

@@ -118,12 +118,13 @@ def test_batch_on_an_external_scheduler(tmp_path, capsys):
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         _wait_for_workers(address, 1, procs)
         scene = tiny_scene(tmp_path, frames=4, name="x")
-        spec = _batch_file(tmp_path, [_scan("x", scene, to="slam")])
+        spec = _batch_file(tmp_path, [_scan("x", scene, to="slam")], progress_every=1)
         code, out, err = run_cli(capsys, "batch", spec, "--out", tmp_path / "out",
                                  "--scheduler", address)
         assert code == 0, err
         assert _stages(tmp_path / "out" / "x")["slam"]["status"] == "done"
         assert "1 of 1 scans done" in out
+        assert "batch: 0 done, 1 running, 0 failed, 1 left (" in out  # a progress line
     finally:
         for p in reversed(procs):
             p.terminate()
