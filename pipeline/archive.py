@@ -66,7 +66,8 @@ def versions() -> dict:
             "python": sys.version.split()[0], "platform": platform.platform(), "packages": pkgs}
 
 
-def _stage_members(ws: Workspace, manifest: dict) -> list[tuple[str, Path]]:
+def _stage_members(ws: Workspace, manifest: dict) -> list[tuple[str, Path, str]]:
+    """(member name, file, sha256) of every recorded output of the done stages, checked."""
     members = []
     for stage in done_stages(manifest):
         for rel, digest in sorted(manifest["stages"][stage].get("outputs", {}).items()):
@@ -74,7 +75,7 @@ def _stage_members(ws: Workspace, manifest: dict) -> list[tuple[str, Path]]:
             if not path.is_file() or sha256_file(path) != digest:
                 raise StageError(f"{path}: missing or changed since the manifest recorded it; "
                                  f"rerun `spslam-pipeline {stage}`")
-            members.append((f"{stage}/{rel}", path))
+            members.append((f"{stage}/{rel}", path, digest))
     return members
 
 
@@ -88,16 +89,13 @@ def write_archive(ws: Workspace, out: Path) -> ArchiveInfo:
         if not ws.config_path.is_file():
             raise StageError(f"{ws.config_path}: missing resolved config")
         vers = json.dumps(versions(), indent=2, sort_keys=True).encode()
-        members: list[tuple[str, bytes | Path]] = [
-            (MANIFEST, ws.manifest_path.read_bytes()), (CONFIG, ws.config_path.read_bytes()),
-            (VERSIONS, vers), *_stage_members(ws, manifest)]
-        sums = "".join(f"{_digest(c)}  {name}\n" for name, c in members)
-        write_archive_file(out, members + [(SUMS, sums.encode())])
+        small = [(MANIFEST, ws.manifest_path.read_bytes()), (CONFIG, ws.config_path.read_bytes()),
+                 (VERSIONS, vers)]
+        members = [(n, c, hashlib.sha256(c).hexdigest()) for n, c in small]
+        members += _stage_members(ws, manifest)
+        sums = "".join(f"{digest}  {name}\n" for name, _, digest in members)
+        write_archive_file(out, [(n, c) for n, c, _ in members] + [(SUMS, sums.encode())])
     return ArchiveInfo(Path(out), len(members) + 1, tuple(stages), json.loads(vers))
-
-
-def _digest(content: bytes | Path) -> str:
-    return sha256_file(content) if isinstance(content, Path) else hashlib.sha256(content).hexdigest()
 
 
 def parse_sums(archive: Path, text: bytes) -> dict[str, str]:

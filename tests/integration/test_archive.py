@@ -100,3 +100,17 @@ def test_verify_rerun_reproduces_the_trajectory_bitwise(archived, tmp_path, caps
     assert new["slam"]["key"] == old["slam"]["key"]  # same input, config and code
     code, out, err = run_cli(capsys, "verify", archive, "--rerun", rerun)
     assert_one_line_error(code, err, "new or empty")
+
+
+def test_archive_refuses_a_workspace_that_disagrees_with_its_manifest(archived, tmp_path, capsys):
+    import shutil
+
+    ws = tmp_path / "ws"
+    shutil.copytree(archived[0], ws)
+    with open(ws / "mesh" / "mesh.ply", "ab") as f:
+        f.write(b"\0")
+    code, out, err = run_cli(capsys, "archive", ws, tmp_path / "a.tar.zst")
+    assert_one_line_error(code, err, str(ws / "mesh" / "mesh.ply"), "changed")
+    assert not (tmp_path / "a.tar.zst").exists()
+    code, out, err = run_cli(capsys, "archive", tmp_path / "empty-ws-dir", tmp_path / "b.tar.zst")
+    assert code == 2
