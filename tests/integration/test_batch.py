@@ -27,8 +27,9 @@ def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
     good = [tiny_scene(tmp_path, frames=4, name=n) for n in ("a", "b")]
     bad = tiny_scene(tmp_path, frames=4, name="c")
     sorted((bad / "depth").iterdir())[1].write_bytes(b"not a png at all")
-    spec = _batch_file(tmp_path, [_scan("a", good[0]), _scan("b", good[1]), _scan("c", bad)],
-                       workers=2, retries=1)
+    # b stops after slam: a stage range per scan, and a shorter test
+    spec = _batch_file(tmp_path, [_scan("a", good[0]), _scan("b", good[1], to="slam"),
+                                  _scan("c", bad)], workers=2, retries=1)
     root = tmp_path / "out"
     code, out, err = run_cli(capsys, "batch", spec, "--out", root)
     assert_one_line_error(code, err, "1 scan(s) failed", "c")
@@ -37,11 +38,13 @@ def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
     assert [rows[n]["status"] for n in "abc"] == ["done", "done", "failed"]
     assert "cannot decode image" in rows["c"]["error"] and rows["a"]["error"] == ""
     assert rows["a"]["ate_rmse_m"] is not None and rows["a"]["wall_s"] > 0
+    assert rows["b"]["ate_rmse_m"] is None  # no eval stage in b's range
     md = (root / "batch_summary.md").read_text()
     assert "| c | failed |" in md and "cannot decode image" in md
     assert "2 done" in out
     first = {n: _stages(root / n) for n in "ab"}
-    assert all(first[n][s]["status"] == "done" for n in "ab" for s in ("slam", "mesh", "eval"))
+    assert all(first["a"][s]["status"] == "done" for s in ("ingest", "slam", "mesh", "eval"))
+    assert sorted(first["b"]) == ["ingest", "slam"] and first["b"]["slam"]["status"] == "done"
     code, out, err = run_cli(capsys, "batch", spec, "--out", root)
     assert code == 2
     assert {n: _stages(root / n) for n in "ab"} == first  # the rerun did no work
