@@ -1,0 +1,85 @@
+"""The SLURM job script a batch file configures, and the split of a chain into tasks."""
+
+from pipeline.batch import segments
+from pipeline.batch_spec import load_batch
+from pipeline.cluster import slurm_cluster
+
+SLURM_YAML = """
+options:
+  slurm:
+    queue: gpu-long
+    account: slam
+    cores: 8
+    memory: 32GB
+    walltime: "03:30:00"
+    gpus: 2
+    processes: 2
+    job_extra_directives: ["--constraint=a100"]
+scans:
+  - {name: office, source: data/office}
+"""
+
+
+def test_slurm_job_script_from_the_batch_file(tmp_path):
+    path = tmp_path / "scans.yaml"
+    path.write_text(SLURM_YAML)
+    spec = load_batch(path)
+    cluster = slurm_cluster(spec.slurm)  # renders only: nothing is submitted without scale()
+    try:
+        lines = cluster.job_script().splitlines()
+    finally:
+        cluster.close()
+    directives = [ln for ln in lines if ln.startswith("#SBATCH")]
+    for want in ("-p gpu-long", "-A slam", "--cpus-per-task=8", "-t 03:30:00", "--gres=gpu:2",
+                 "--constraint=a100"):
+        assert f"#SBATCH {want}" in directives, (want, directives)
+    assert any(d.startswith("#SBATCH --mem=") for d in directives)
+    worker = next(ln for ln in lines if "dask_worker" in ln or "dask worker" in ln)
+    assert "--resources GPU=1" in worker and "--nworkers 2" in worker
+
+
+def test_cpu_job_script_asks_for_no_gpu(tmp_path):
+    path = tmp_path / "scans.yaml"
+    path.write_text(SLURM_YAML.replace("    gpus: 2\n", ""))
+    cluster = slurm_cluster(load_batch(path).slurm)
+    try:
+        script = cluster.job_script()
+    finally:
+        cluster.close()
+    assert "--gres" not in script and "GPU=" not in script
+
+
+def test_segments_put_device_stages_on_gpu_workers():
+    stages = ("ingest", "slam", "refine", "mesh", "texture", "eval")
+    assert segments(stages, "cpu") == [(stages, None)]
+    assert segments(stages, "cuda") == [(("ingest",), None), (stages[1:], {"GPU": 1})]
+    assert segments(("slam", "mesh"), "cuda:1") == [(("slam", "mesh"), {"GPU": 1})]
+
+
+class _RecordingClient:
+    """Stands in for distributed.Client: records what would be submitted."""
+
+    def __init__(self):
+        self.calls = []
+
+    def submit(self, fn, *args, **kwargs):
+        self.calls.append((args, kwargs))
+        return f"future-{len(self.calls)}"
+
+
+def test_cuda_scans_ask_for_the_gpu_resource(tmp_path):
+    from pipeline.batch import submit_scan
+    from pipeline.batch_spec import ScanSpec
+
+    client = _RecordingClient()
+    scan = ScanSpec("s", str(tmp_path), overrides=("device=cuda",))
+    futures = submit_scan(client, scan, tmp_path, retries=2)
+    assert futures == ["future-1", "future-2"]
+    (a1, k1), (a2, k2) = client.calls
+    assert a1[2] == ("ingest",) and k1["resources"] is None and a1[3] is None
+    assert a2[2][0] == "slam" and k2["resources"] == {"GPU": 1} and a2[3] == "future-1"
+    assert k1["retries"] == k2["retries"] == 2
+    assert isinstance(a1[0], dict) and a1[0]["name"] == "s"  # plain data travels
+    cpu = _RecordingClient()
+    submit_scan(cpu, ScanSpec("s", str(tmp_path)), tmp_path, retries=0)
+    assert [k["resources"] for _, k in cpu.calls] == [None]
