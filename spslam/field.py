@@ -87,9 +87,8 @@ class SceneField(nn.Module):
         The decoder runs only on the valid points."""
         if points.ndim != 2 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
-        emb, valid = self.volume.query(points)
-        idx = torch.nonzero(valid).squeeze(1)
-        x = torch.cat([emb.index_select(0, idx), points.to(emb).index_select(0, idx)], dim=-1)
+        emb, idx, valid = self.volume.query_valid(points)
+        x = torch.cat([emb, points.to(emb).index_select(0, idx)], dim=-1)
         t = torch.tanh(self.geo_decoder(x)[:, 0])
         tsdf = torch.ones(points.shape[0], dtype=emb.dtype, device=emb.device)
         return tsdf.index_put((idx,), t), valid

@@ -212,19 +212,32 @@ class SparseVolume(nn.Module):
             feat (N, D) (zeros where invalid), valid (N,) bool: all 8 corners of the point's voxel
             are allocated (and the point is finite). Never raises for far or non-finite points.
         """
+        feat, idx, valid = self.query_valid(points)
+        out = feat.new_zeros(points.shape[0], self.embed_dim)
+        return out.index_put((idx,), feat), valid
+
+    def query_valid(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`query` computed for the valid points only (most ray samples lie in free space,
+        outside the allocated band, and need neither the gather nor its backward pass).
+
+        Returns:
+            feat (M, D) of the valid points, idx (M,) their indices in ``points``, valid (N,).
+        """
         base, frac, finite = point_voxels(points, self.voxel_size)
         vox_keys, vox_rows = self._voxel_table()
         if vox_keys.numel() == 0 or points.shape[0] == 0:
             valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
-            return self.embeddings.new_zeros(points.shape[0], self.embed_dim), valid
+            idx = torch.zeros(0, dtype=torch.int64, device=points.device)
+            return self.embeddings.new_zeros(0, self.embed_dim) + 0 * frac.sum(), idx, valid
         keys = pack_coords(base, check=False)  # bounded by point_voxels
         pos = torch.searchsorted(vox_keys, keys).clamp_max(vox_keys.numel() - 1)
         valid = (vox_keys[pos] == keys) & finite
-        rows = vox_rows[pos]  # (N, 8); rows of invalid points get zero weight
+        idx = torch.nonzero(valid).squeeze(1)
+        rows = vox_rows[pos.index_select(0, idx)]  # (M, 8)
         off = CORNER_OFFSETS.to(base.device, frac.dtype)
-        w = (off * frac[:, None, :] + (1 - off) * (1 - frac[:, None, :])).prod(dim=-1)  # (N, 8)
-        w = w * valid[:, None].to(w.dtype)
-        return weighted_gather(self.embeddings, rows, w), valid
+        f = frac.index_select(0, idx)[:, None, :]
+        w = (off * f + (1 - off) * (1 - f)).prod(dim=-1)  # (M, 8)
+        return weighted_gather(self.embeddings, rows, w), idx, valid
 
     def _voxel_table(self) -> tuple[Tensor, Tensor]:
         """Sorted keys (V,) of the complete voxels and the rows (V, 8) of their corners, built
