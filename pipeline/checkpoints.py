@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
 
-from pipeline.workspace import sha256_file
+from pipeline.workspace import StageOutcome, Workspace, sha256_file
 
 _NAME = re.compile(r"^ckpt-(\d{8})\.pt$")
 
@@ -74,3 +75,14 @@ def load_latest(folder: Path, warn: Callable[[str], None] = print,
             continue
         return step_of(path), state
     return None
+
+
+def run_checkpointed_stage(ws: Workspace, stage: str, config: Any, inputs: dict,
+                           body: Callable[[Path, str], dict | None], force: bool = False,
+                           log: Callable[[str], None] = print) -> StageOutcome:
+    """:meth:`Workspace.run_stage` of a stage that checkpoints under
+    ``ws.checkpoint_dir(stage, key)``; its checkpoints are removed once it is done."""
+    outcome = ws.run_stage(stage, config, inputs, body, force=force, log=log)
+    if not outcome.skipped:
+        shutil.rmtree(ws.checkpoint_dir(stage, outcome.key), ignore_errors=True)
+    return outcome

@@ -110,6 +110,26 @@ def slam(ws, device, recipe, sets, force) -> None:
 
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
+@click.option("--iters", type=int, default=None,
+              help="Refinement iterations K (default: the config's, 200); 0 passes the slam "
+                   "outputs through unchanged.")
+@recipe_opt
+@set_opt
+@force_opt
+def refine(ws, iters, recipe, sets, force) -> None:
+    """Refine all of WS's poses and the scene model jointly after the SLAM pass (resumes from the
+    newest checkpoint)."""
+    from pipeline.stages import refine as stage
+
+    workspace = Workspace(ws)
+    extra = (f"refine.iters={iters}",) if iters is not None else ()
+    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
+    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("refine")))
+    save_config(workspace, cfg)
+
+
+@cli.command()
+@click.argument("ws", type=click.Path(path_type=Path))
 @click.option("--step", type=float, default=None,
               help="Marching-cubes grid step in metres (default: the config's, 0.02).")
 @click.option("--cull", type=click.Choice(["frustum", "frustum+depth"]), default=None,

@@ -8,7 +8,7 @@ import platform
 import sys
 from pathlib import Path
 
-from pipeline.workspace import code_version
+from pipeline.workspace import ARTIFACTS, code_version
 
 PACKAGES = ("torch", "numpy", "scipy", "open3d-cpu", "open3d", "mcap", "mcap-protobuf-support",
             "foxglove-schemas-protobuf", "protobuf", "opencv-python-headless", "trimesh",
@@ -23,6 +23,15 @@ def package_versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             continue
     return out
+
+
+def config_sections(cfg, names) -> dict:
+    """The named top-level sections (or values) of a config as plain data: what a stage's key
+    and provenance record of the config."""
+    from spslam.config import to_dict
+
+    full = to_dict(cfg)
+    return {k: full[k] for k in names}
 
 
 def provenance(stage: str, config: dict, inputs: dict, key: str, extra: dict | None = None) -> dict:
@@ -41,3 +50,10 @@ def provenance(stage: str, config: dict, inputs: dict, key: str, extra: dict | N
 
 def write_provenance(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def write_stage_provenance(tmp: Path, stage: str, config: dict, inputs: dict, key: str,
+                           extra: dict | None = None) -> None:
+    """Write the stage's ``provenance.json`` into its temp output folder ``tmp``."""
+    write_provenance(tmp / ARTIFACTS[stage]["provenance"],
+                     provenance(stage, config, inputs, key, extra))

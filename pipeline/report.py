@@ -23,8 +23,9 @@ import numpy as np  # noqa: E402
 
 from pipeline.workspace import ARTIFACTS  # noqa: E402
 
-__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors", "write_report",
-           "metric_rows", "write_outputs", "headline"]
+__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors",
+           "plot_refine_losses", "write_report", "metric_rows", "write_outputs",
+           "headline"]
 
 _AXES = "xyz"
 _DPI = 110
@@ -43,6 +44,14 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=_DPI)
     plt.close(fig)
     return path
+
+
+def _save_panels(fig, axes, path: Path, loc: str = "upper right") -> Path:
+    """Grid and legend on every panel, then save."""
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(loc=loc, fontsize=8)
+    return _save(fig, path)
 
 
 def plot_trajectory(path: Path, est_xyz, gt_xyz, title: str = "Trajectory") -> Path:
@@ -98,10 +107,7 @@ def plot_tracking(path: Path, rows: Sequence[dict]) -> Path:
         ax1.plot(f, [float(r[key]) for r in rows], ".-", color=colour, lw=1.0, label=label)
     ax1.set_xlabel("frame [index]")
     ax1.set_ylabel("time per frame [ms]")
-    for ax in (ax0, ax1):
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    return _save(fig, path)
+    return _save_panels(fig, (ax0, ax1), path)
 
 
 def plot_mesh_errors(path: Path, points, dist_m, threshold_m: float) -> Path:
@@ -128,6 +134,36 @@ def plot_mesh_errors(path: Path, points, dist_m, threshold_m: float) -> Path:
 
 # ---------------------------------------------------------------------------------------------
 # the report
+
+
+def plot_refine_losses(path: Path, iteration_losses, before, after) -> Path:
+    """The refinement's loss: top, the training loss of every iteration (fresh random rays, so it
+    is noisy) with the mean per-frame loss before and after; bottom, the per-frame loss on a fixed
+    pixel sample before and after refinement. Losses are the weighted training loss, unitless.
+
+    Args:
+        iteration_losses: (K,) loss per iteration; before, after: (N,) loss per frame.
+    """
+    it = np.asarray(iteration_losses, float)
+    b, a = np.asarray(before, float), np.asarray(after, float)
+    fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(10, 6.0))
+    if it.size:
+        ax0.plot(np.arange(1, it.size + 1), it, color="tab:blue", lw=0.8,
+                 label="training loss (random rays)")
+    ax0.axhline(np.nanmean(b), color="tab:red", ls="--", lw=1.0,
+                label=f"before: mean per-frame loss {np.nanmean(b):.4g}")
+    ax0.axhline(np.nanmean(a), color="tab:green", ls="--", lw=1.0,
+                label=f"after: mean per-frame loss {np.nanmean(a):.4g}")
+    ax0.set_xlabel("refinement iteration [count]")
+    ax0.set_ylabel("loss [1]")
+    ax0.set_title(f"Refinement: {it.size} iterations over all frames")
+    frames = np.arange(b.size)
+    ax1.plot(frames, b, ".-", color="tab:red", lw=1.0, label="before (slam)")
+    ax1.plot(frames, a, ".-", color="tab:green", lw=1.0, label="after (refined)")
+    ax1.set_xlabel("frame [index]")
+    ax1.set_ylabel("loss on fixed pixels [1]")
+    ax1.set_title("Per-frame loss before and after refinement")
+    return _save_panels(fig, (ax0, ax1), path, loc="best")
 
 
 def _fmt(v) -> str:

@@ -27,6 +27,11 @@ def _slam(ws, cfg, src, force, log):
     slam.run(ws, cfg, force=force, log=log)
 
 
+def _refine(ws, cfg, src, force, log):
+    from pipeline.stages import refine
+    refine.run(ws, cfg, force=force, log=log)
+
+
 def _mesh(ws, cfg, src, force, log):
     from pipeline.stages import mesh
     mesh.run(ws, cfg, force=force, log=log)
@@ -42,6 +47,7 @@ def _eval(ws, cfg, src, force, log):
 STAGE_RUNNERS: dict[str, Callable] = {
     "ingest": _ingest,
     "slam": _slam,
+    "refine": _refine,
     "mesh": _mesh,
     "eval": _eval,
 }

@@ -46,6 +46,13 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "poses_mcap": "poses.mcap",
         "provenance": "provenance.json",
     },
+    "refine": {
+        "trajectory": "trajectory.txt",
+        "model": "model.pt",
+        "losses": "losses.json",
+        "plot_losses": "losses.png",
+        "provenance": "provenance.json",
+    },
     "mesh": {
         "raw": "mesh_raw.ply",
         "mesh": "mesh.ply",

@@ -258,6 +258,38 @@ class MeshConfig:
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    iters: int = 200
+    """K: joint iterations over all frames after the SLAM pass (0 passes the slam outputs
+    through unchanged). On the 40-frame 160x120 generated scene, ATE fell from 0.517 to 0.495 cm
+    at 200 (0.501 at 100); an iteration costs about one mapping iteration of as many rays."""
+    pixels: int = 2048
+    """Rays per iteration, stratified over every frame of the pixel database (pixels / N each,
+    at least one)."""
+    lr_embed: float = 0.004
+    """Learning rate of the voxel embeddings (mapping's)."""
+    lr_plane: float = 0.004
+    """Learning rate of the tri-planes (mapping's)."""
+    lr_decoder: float = 0.001
+    """Learning rate of both decoders (mapping's)."""
+    lr_pose: float = 0.0001
+    """Learning rate of the poses (frame 0 stays fixed: it anchors the world frame). A tenth of
+    mapping's: with every frame moving at once, 0.0005 and 0.001 raised the ATE on the
+    generated scene, 0.0001 lowered it most."""
+    lr_final: float = 0.1
+    """The learning rates fall linearly to this fraction of their value at the last iteration."""
+    optimize_poses: bool = True
+    """Optimise every frame's pose with the map. False refines the map only."""
+    eval_pixels: int = 256
+    """Stored pixels per frame (the first ones: a random sample) on which the loss before and
+    after refinement is measured, with deterministic bin-midpoint samples."""
+    checkpoint_every: int = 50
+    """Save the whole refinement state every this many iterations."""
+    keep_checkpoints: int = 2
+    """Complete checkpoints kept on disk."""
+
+
+@dataclass(frozen=True)
 class Config:
     seed: int = 0
     """One seed drives every random choice."""
@@ -274,6 +306,7 @@ class Config:
     pixeldb: PixelDBConfig = field(default_factory=PixelDBConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 

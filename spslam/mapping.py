@@ -33,17 +33,94 @@ class MapResult:
     """Number of frames optimised."""
 
 
-def _make_optimizer(field, pose_param: Tensor | None, cfg: Config) -> torch.optim.Optimizer:
-    groups = field.param_groups(cfg.mapping)
-    if pose_param is not None:
-        groups.append({"name": "poses", "params": [pose_param], "lr": cfg.mapping.lr_pose})
-    return torch.optim.Adam(groups)
+class JointOptimisation:
+    """The joint optimisation of the scene field and the poses of a fixed set of frames, with one
+    Adam optimiser that lives as long as this object (mapping builds one per mapping step; the
+    refinement keeps one for all its iterations and checkpoints it with :meth:`state_dict`).
+
+    Every :meth:`iteration` draws ``pixels / F`` stored pixels of each of the F frames, so the
+    rays are stratified over the frames and none is left out. Frame 0's pose never moves: it
+    anchors the world frame.
+
+    Args:
+        field: the scene field (optimised).
+        poses: (N, 7) all frames' poses; rows ``frame_ids`` are the starting poses.
+        frame_ids: (F,) int64 frame ids, all present in ``pixeldb``.
+        K: (3, 3) intrinsics; cfg: the config (render, loss, volume.truncation).
+        pixels: rays per iteration; lrs: any object with ``lr_embed``, ``lr_plane``,
+            ``lr_decoder`` and ``lr_pose`` (:class:`MappingConfig`, :class:`RefineConfig`).
+        optimise_poses: False keeps the poses fixed and optimises the field only.
+    """
+
+    def __init__(self, field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor,
+                 cfg: Config, pixels: int, lrs, optimise_poses: bool = True):
+        self.field, self.pixeldb, self.K, self.cfg = field, pixeldb, K, cfg
+        self.frame_ids = frame_ids.to(torch.int64).cpu()
+        self.movable = self.frame_ids != 0
+        self.pose_param = None
+        if optimise_poses and bool(self.movable.any()):
+            self.pose_param = poses[self.frame_ids[self.movable]].detach().clone()
+            self.pose_param.requires_grad_(True)
+        self.fixed = poses[self.frame_ids].detach()
+        groups = field.param_groups(lrs)
+        if self.pose_param is not None:
+            groups.append({"name": "poses", "params": [self.pose_param], "lr": lrs.lr_pose})
+        self.optimizer = torch.optim.Adam(groups)
+        self.per_frame = max(1, int(pixels) // max(self.frame_ids.numel(), 1))
+        self.row_of_movable = torch.cumsum(self.movable.long(), 0) - 1
+
+    def _ray_poses(self, fidx: Tensor) -> Tensor:
+        if self.pose_param is None:
+            return self.fixed[fidx]
+        sel = torch.where(self.movable[fidx], self.row_of_movable[fidx], 0)
+        return torch.where(self.movable[fidx, None].to(self.fixed.device), self.pose_param[sel],
+                           self.fixed[fidx])
+
+    def iteration(self, gen: torch.Generator) -> float | None:
+        """One optimiser step on freshly drawn rays; its loss, or None when no frame has pixels."""
+        fidx, uv, rgb, depth = self.pixeldb.sample(self.frame_ids, self.per_frame, gen)
+        if fidx.numel() == 0:
+            return None
+        ray_poses = self._ray_poses(fidx.cpu())
+        origins, dirs = pixel_rays(uv.to(ray_poses.dtype), self.K, ray_poses)
+        out = render_rays(self.field, origins, dirs, depth, self.cfg, generator=gen)
+        loss, _ = total_loss(out, rgb, depth, self.cfg.loss, self.cfg.volume.truncation)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        return float(loss.detach())
+
+    def write_poses(self, poses: Tensor) -> None:
+        """Copy the optimised poses, quaternions normalised (qw >= 0), into rows ``frame_ids`` of
+        the (N, 7) ``poses``; nothing when the poses are not optimised."""
+        if self.pose_param is None:
+            return
+        with torch.no_grad():
+            q = self.pose_param[:, 3:] / self.pose_param[:, 3:].norm(dim=1, keepdim=True)
+            q = torch.where(q[:, 3:] < 0, -q, q)
+            poses[self.frame_ids[self.movable]] = torch.cat([self.pose_param[:, :3], q],
+                                                            dim=1).to(poses)
+
+    def state_dict(self) -> dict:
+        """The optimised poses and the optimiser state (tensors and plain data)."""
+        pose = None if self.pose_param is None else self.pose_param.detach().cpu().clone()
+        return {"pose_param": pose, "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` into an object built over the same field and frames."""
+        if (state["pose_param"] is None) != (self.pose_param is None):
+            raise ValueError("saved joint optimisation does not match (pose optimisation)")
+        if self.pose_param is not None:
+            with torch.no_grad():
+                self.pose_param.copy_(state["pose_param"])
+        self.optimizer.load_state_dict(state["optimizer"])
 
 
 def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor, cfg: Config,
              gen: torch.Generator, iters: int | None = None, optimise_poses: bool = True
              ) -> MapResult:
-    """Run ``iters`` (default ``cfg.mapping.iters``) joint iterations; updates ``poses`` in place.
+    """Run ``iters`` (default ``cfg.mapping.iters``) joint iterations with a fresh optimiser and
+    the mapping learning rates; updates ``poses`` in place.
 
     Args:
         field: the scene field (optimised).
@@ -52,37 +129,13 @@ def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tenso
         K: (3, 3) intrinsics; gen: CPU generator of pixel and sample draws.
     """
     iters = cfg.mapping.iters if iters is None else iters
-    frame_ids = frame_ids.to(torch.int64).cpu()
-    movable = frame_ids != 0
-    pose_param = None
-    if optimise_poses and bool(movable.any()):
-        pose_param = poses[frame_ids[movable]].detach().clone().requires_grad_(True)
-    fixed = poses[frame_ids].detach()
-    opt = _make_optimizer(field, pose_param, cfg)
-    per_frame = max(1, cfg.mapping.pixels // max(frame_ids.numel(), 1))
-    row_of_movable = torch.cumsum(movable.long(), 0) - 1
+    joint = JointOptimisation(field, poses, frame_ids, pixeldb, K, cfg, cfg.mapping.pixels,
+                              cfg.mapping, optimise_poses)
     losses = []
     for _ in range(iters):
-        fidx, uv, rgb, depth = pixeldb.sample(frame_ids, per_frame, gen)
-        if fidx.numel() == 0:
+        loss = joint.iteration(gen)
+        if loss is None:
             break
-        fidx = fidx.cpu()
-        if pose_param is None:
-            ray_poses = fixed[fidx]
-        else:
-            sel = torch.where(movable[fidx], row_of_movable[fidx], 0)
-            ray_poses = torch.where(movable[fidx, None].to(poses.device), pose_param[sel],
-                                    fixed[fidx])
-        origins, dirs = pixel_rays(uv.to(ray_poses.dtype), K, ray_poses)
-        out = render_rays(field, origins, dirs, depth, cfg, generator=gen)
-        loss, _ = total_loss(out, rgb, depth, cfg.loss, cfg.volume.truncation)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-    if pose_param is not None:
-        with torch.no_grad():
-            q = pose_param[:, 3:] / pose_param[:, 3:].norm(dim=1, keepdim=True)
-            q = torch.where(q[:, 3:] < 0, -q, q)
-            poses[frame_ids[movable]] = torch.cat([pose_param[:, :3], q], dim=1).to(poses)
-    return MapResult(losses, int(frame_ids.numel()))
+        losses.append(loss)
+    joint.write_poses(poses)
+    return MapResult(losses, int(joint.frame_ids.numel()))

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from pipeline import report
 from pipeline.errors import InputError
 from pipeline.mcap_io import DepthStream, ScanReader
-from pipeline.models import load_field
+from pipeline.models import load_field, read_mesh
 from pipeline.provenance import provenance, write_provenance
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
@@ -53,22 +53,6 @@ def read_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(poses))):
         raise InputError(path, "NaN or infinite values in the trajectory")
     return t, poses
-
-
-def read_mesh(path: Path) -> trimesh.Trimesh:
-    """A triangle mesh (metres) from a PLY/OBJ/... file; InputError without faces or area."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such mesh file")
-    try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types on malformed files
-        raise InputError(path, f"unreadable mesh ({type(e).__name__}: {e})") from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise InputError(path, "mesh has no faces")
-    if not np.all(np.isfinite(mesh.vertices)) or not mesh.area > 0:
-        raise InputError(path, "mesh has non-finite vertices or no surface area")
-    return mesh
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Stage ``mesh``: the slam stage's scene model and trajectory -> a culled, cleaned, coloured mesh.
+"""Stage ``mesh``: the scene model and trajectory -> a culled, cleaned, coloured mesh. They are the
+refine stage's when it is done, else the slam stage's (:func:`pipeline.models.estimate_source`).
 
 Outputs (``WS/mesh/``):
 
@@ -27,7 +28,7 @@ import trimesh
 
 from pipeline.errors import StageError
 from pipeline.mcap_io import DepthStream, ScanReader
-from pipeline.models import load_field
+from pipeline.models import estimate_source, load_field
 from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace
@@ -124,17 +125,20 @@ def _check(cfg: Config) -> None:
 
 def run(ws: Workspace, cfg: Config, force: bool = False,
         log: Callable[[str], None] = print) -> MeshResult:
-    """Mesh the slam stage's scene model, cull it to the estimated cameras and clean it."""
+    """Mesh the scene model (refine's, else slam's), cull it to the estimated cameras and clean
+    it."""
     _check(cfg)
-    slam = ws.require_done("slam")["outputs"]
+    src = estimate_source(ws)
+    est = ws.require_done(src)["outputs"]
     ingest = ws.require_done("ingest")["outputs"]
-    sn = ARTIFACTS["slam"]
-    inputs = {"model": slam[sn["model"]], "trajectory": slam[sn["trajectory"]],
+    sn = ARTIFACTS[src]
+    inputs = {"source": src, "model": est[sn["model"]], "trajectory": est[sn["trajectory"]],
               "scan": ingest[ARTIFACTS["ingest"]["scan"]]}
     scfg = stage_config(cfg)
 
     def body(tmp: Path, key: str) -> dict:
-        stats = _build(tmp, cfg, ws.artifact("slam", "model"), ws.artifact("slam", "trajectory"),
+        log(f"mesh: model and trajectory of the {src} stage")
+        stats = _build(tmp, cfg, ws.artifact(src, "model"), ws.artifact(src, "trajectory"),
                        ws.artifact("ingest", "scan"), log)
         write_provenance(tmp / ARTIFACTS["mesh"]["provenance"],
                          provenance("mesh", scfg, inputs, key, {"stats": stats}))

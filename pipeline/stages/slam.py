@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,9 +19,9 @@ from typing import Callable
 import numpy as np
 import torch
 
-from pipeline.checkpoints import load_latest, save_checkpoint
-from pipeline.errors import StageError
+from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.mcap_io import ScanReader, ScanWriter
+from pipeline.models import setup_torch
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import write_tum
@@ -48,14 +47,6 @@ def stage_config(cfg: Config) -> dict:
     """The parts of the config that change the slam stage's result."""
     full = to_dict(cfg)
     return {k: full[k] for k in SLAM_SECTIONS}
-
-
-def _setup_torch(cfg: Config) -> None:
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise StageError(f"device '{cfg.device}' requested but CUDA is not available")
-    if cfg.slam.threads > 0:
-        torch.set_num_threads(cfg.slam.threads)
-    torch.use_deterministic_algorithms(cfg.slam.deterministic, warn_only=True)
 
 
 def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
@@ -125,7 +116,7 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
     scfg = stage_config(cfg)
 
     def body(tmp: Path, key: str) -> dict:
-        _setup_torch(cfg)
+        setup_torch(cfg)
         reader = ScanReader(scan)
         ckpt_dir = ws.checkpoint_dir("slam", key)
         t0 = time.perf_counter()
@@ -137,10 +128,9 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
                          provenance("slam", scfg, inputs, key, {"summary": summary}))
         return summary
 
-    outcome = ws.run_stage("slam", scfg, inputs, body, force=force, log=log)
+    outcome = run_checkpointed_stage(ws, "slam", scfg, inputs, body, force=force, log=log)
     summary = outcome.record.get("result", {})
     if not outcome.skipped:
-        shutil.rmtree(ws.checkpoint_dir("slam", outcome.key), ignore_errors=True)
         log(f"slam: {summary.get('frames')} frames, {summary.get('voxels')} voxels, "
             f"model {summary.get('model_mb')} MB, "
             f"tracking {summary.get('track_ms_per_iter')} ms/it, "
