@@ -148,6 +148,28 @@ def mesh(ws, step, cull, recipe, sets, force) -> None:
     save_config(workspace, cfg)
 
 
+@cli.command()
+@click.argument("ws", type=click.Path(path_type=Path))
+@click.option("--size", type=int, default=None,
+              help="Texture atlas width and height in texels (default: the config's, 2048).")
+@click.option("--mode", type=click.Choice(["field", "photometric"]), default=None,
+              help="Texel colours from the colour field, or projected from the input frames "
+                   "(default: the config's, field).")
+@recipe_opt
+@set_opt
+@force_opt
+def texture(ws, size, mode, recipe, sets, force) -> None:
+    """UV-unwrap WS's culled mesh, bake its texture and export GLB and OBJ + MTL + PNG."""
+    from pipeline.stages import texture as stage
+
+    workspace = Workspace(ws)
+    extra = tuple(f"texture.{k}={v}" for k, v in (("size", size), ("mode", mode))
+                  if v is not None)
+    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
+    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("texture")))
+    save_config(workspace, cfg)
+
+
 @cli.command("eval")
 @click.argument("ws", required=False, type=click.Path(path_type=Path))
 @click.option("--gt-traj", type=click.Path(path_type=Path), default=None,

@@ -12,7 +12,7 @@ from pipeline.workspace import ARTIFACTS, code_version
 
 PACKAGES = ("torch", "numpy", "scipy", "open3d-cpu", "open3d", "mcap", "mcap-protobuf-support",
             "foxglove-schemas-protobuf", "protobuf", "opencv-python-headless", "trimesh",
-            "pymeshlab", "rosbags", "scikit-image", "click", "pyyaml")
+            "pymeshlab", "rosbags", "scikit-image", "xatlas", "click", "pyyaml")
 
 
 def package_versions() -> dict[str, str]:

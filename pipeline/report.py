@@ -24,8 +24,8 @@ import numpy as np  # noqa: E402
 from pipeline.workspace import ARTIFACTS  # noqa: E402
 
 __all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors",
-           "plot_refine_losses", "write_report", "metric_rows", "write_outputs",
-           "headline"]
+           "plot_refine_losses", "plot_texture_preview", "write_report", "metric_rows",
+           "write_outputs", "headline"]
 
 _AXES = "xyz"
 _DPI = 110
@@ -164,6 +164,27 @@ def plot_refine_losses(path: Path, iteration_losses, before, after) -> Path:
     ax1.set_ylabel("loss on fixed pixels [1]")
     ax1.set_title("Per-frame loss before and after refinement")
     return _save_panels(fig, (ax0, ax1), path, loc="best")
+
+
+def plot_texture_preview(path: Path, atlas, view, title: str) -> Path:
+    """The texture atlas beside an orthographic colour view of the textured surface.
+
+    Args:
+        atlas: (P, P, 3) uint8 texture image (downscaled); view: (P, P, 3) uint8 splat of the
+            texel colours (:func:`spslam.texturing.top_down_view`).
+    """
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 5.6))
+    ax0.imshow(atlas, interpolation="nearest")
+    ax0.set_title(f"texture atlas (downscaled)\n{title}", fontsize=9)
+    ax0.set_xlabel("u [preview pixel]")
+    ax0.set_ylabel("v [preview pixel, from the top]")
+    ax1.imshow(view, interpolation="nearest")
+    ax1.set_title("texel colours seen along the scene's thinnest axis\n(orthographic, nearest "
+                  "surface in front)", fontsize=9)
+    ax1.set_axis_off()
+    fig.savefig(path, dpi=_DPI, bbox_inches="tight")  # the two-line titles need the room
+    plt.close(fig)
+    return Path(path)
 
 
 def _fmt(v) -> str:

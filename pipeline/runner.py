@@ -37,6 +37,11 @@ def _mesh(ws, cfg, src, force, log):
     mesh.run(ws, cfg, force=force, log=log)
 
 
+def _texture(ws, cfg, src, force, log):
+    from pipeline.stages import texture
+    texture.run(ws, cfg, force=force, log=log)
+
+
 def _eval(ws, cfg, src, force, log):
     from pipeline.stages import evaluate
     evaluate.run(ws, cfg, force=force, log=log)
@@ -49,6 +54,7 @@ STAGE_RUNNERS: dict[str, Callable] = {
     "slam": _slam,
     "refine": _refine,
     "mesh": _mesh,
+    "texture": _texture,
     "eval": _eval,
 }
 

@@ -59,6 +59,15 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "stats": "mesh_stats.json",
         "provenance": "provenance.json",
     },
+    "texture": {
+        "glb": "mesh_textured.glb",
+        "obj": "mesh_textured.obj",
+        "mtl": "mesh_textured.mtl",
+        "texture": "texture.png",
+        "stats": "texture_stats.json",
+        "preview": "preview.png",
+        "provenance": "provenance.json",
+    },
     "eval": {
         "metrics": "metrics.json", "report_md": "report.md", "report_html": "report.html",
         "gt_trajectory": "gt_trajectory.txt", "plot_trajectory": "trajectory.png",

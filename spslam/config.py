@@ -290,6 +290,35 @@ class RefineConfig:
 
 
 @dataclass(frozen=True)
+class TextureConfig:
+    size: int = 2048
+    """Width and height of the square texture atlas, texels."""
+    padding: int = 4
+    """Texels between the charts of the atlas (xatlas), and the seam dilation in texels."""
+    max_faces: int = 10000
+    """Meshes with more faces are decimated (quadric edge collapse) to this many before the UV
+    unwrap: xatlas takes about 0.3 ms per face on 2 CPU cores (3 s at 10k faces, minutes at
+    100k). The textured mesh is the light deliverable, its texture carries the colour detail;
+    mesh.ply keeps the full geometry. 0 keeps every face."""
+    mode: str = "field"
+    """Texel colours: 'field' queries the colour decoder at each texel's surface point;
+    'photometric' projects the input frames with the estimated poses (view angle and distance
+    weighted, depth tested), with the field's colour where no frame sees the texel."""
+    frame_stride: int = 5
+    """Photometric mode: project every frame_stride-th frame."""
+    depth_tolerance: float = 0.03
+    """Photometric mode: a frame sees a texel when its depth there is within this many metres of
+    the texel's depth."""
+    min_cos: float = 0.2
+    """Photometric mode: frames viewing a texel at a larger angle (cosine below this) are
+    ignored."""
+    chunk: int = 65536
+    """Texels per batched field query."""
+    preview_size: int = 512
+    """Edge of each panel of the preview PNG, pixels."""
+
+
+@dataclass(frozen=True)
 class Config:
     seed: int = 0
     """One seed drives every random choice."""
@@ -308,6 +337,7 @@ class Config:
     slam: SlamConfig = field(default_factory=SlamConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 

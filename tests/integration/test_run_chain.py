@@ -8,7 +8,8 @@ from tests.helpers import run_cli, tiny_scene
 
 FAST = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",
         "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint_every=100",
-        "refine.iters=4", "refine.pixels=256", "refine.eval_pixels=64"]
+        "refine.iters=4", "refine.pixels=256", "refine.eval_pixels=64", "texture.size=256",
+        "texture.max_faces=2000"]
 
 
 def _sets():
@@ -26,7 +27,7 @@ def test_run_chain_then_rerun_does_nothing(tmp_path, capsys):
     code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic", *_sets())
     assert code == 0, err
     first = _ended(ws)
-    for stage in ("ingest", "slam", "refine", "mesh", "eval"):
+    for stage in ("ingest", "slam", "refine", "mesh", "texture", "eval"):
         assert first[stage][0] == "done", (stage, first)
     assert (ws / "eval" / "report.html").exists()
     # the workspace alone: ingest is done, so the chain starts after it; nothing is rerun
