@@ -28,7 +28,9 @@ demo:
 	@[ -d demo/scene ] || $(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240
 	$(BIN)/spslam-pipeline ingest demo/scene demo/ws --recipe synthetic
 	$(BIN)/spslam-pipeline slam demo/ws
+	$(BIN)/spslam-pipeline refine demo/ws
 	$(BIN)/spslam-pipeline mesh demo/ws
+	$(BIN)/spslam-pipeline texture demo/ws
 	$(BIN)/spslam-pipeline eval demo/ws --gt-mesh demo/scene/mesh.ply
 	$(BIN)/spslam-pipeline status demo/ws
 	@echo "report: demo/ws/eval/report.html"
