@@ -133,8 +133,8 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def bake_field(field, points: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """(T, 3) uint8 colours of the scene field's colour decoder at ``points (T, 3)``, queried in
     batches of ``chunk`` without gradients."""
-    p = torch.as_tensor(np.asarray(points), dtype=field.volume.embeddings.dtype,
-                        device=field.volume.keys.device)
+    p = torch.tensor(np.asarray(points, np.float64), dtype=field.volume.embeddings.dtype,
+                     device=field.volume.keys.device)  # a copy: the input may be read-only
     if p.shape[0] == 0:
         return np.zeros((0, 3), np.uint8)
     (rgb,) = _evaluate(field.color, p, int(chunk))
