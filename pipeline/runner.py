@@ -27,9 +27,19 @@ def _slam(ws, cfg, src, force, log, **_):
     slam.run(ws, cfg, force=force, log=log)
 
 
+def _refine(ws, cfg, src, force, log, **_):
+    from pipeline.stages import refine
+    refine.run(ws, cfg, force=force, log=log)
+
+
 def _mesh(ws, cfg, src, force, log, **_):
     from pipeline.stages import mesh
     mesh.run(ws, cfg, force=force, log=log)
+
+
+def _texture(ws, cfg, src, force, log, **_):
+    from pipeline.stages import texture
+    texture.run(ws, cfg, force=force, log=log)
 
 
 def _eval(ws, cfg, src, force, log, gt_traj=None, gt_mesh=None, **_):
@@ -38,12 +48,14 @@ def _eval(ws, cfg, src, force, log, gt_traj=None, gt_mesh=None, **_):
 
 
 # Stage name -> callable(ws, cfg, src, force, log, **extra); extra holds the eval stage's
-# ground-truth options (gt_traj, gt_mesh), ignored by the other stages. A stage not listed here is not built yet and
-# is skipped by the chain with a note.
+# ground-truth options (gt_traj, gt_mesh), ignored by the other stages. A stage not listed here
+# is not built yet and is skipped by the chain with a note.
 STAGE_RUNNERS: dict[str, Callable] = {
     "ingest": _ingest,
     "slam": _slam,
+    "refine": _refine,
     "mesh": _mesh,
+    "texture": _texture,
     "eval": _eval,
 }
 

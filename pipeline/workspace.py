@@ -46,10 +46,26 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "poses_mcap": "poses.mcap",
         "provenance": "provenance.json",
     },
+    "refine": {
+        "trajectory": "trajectory.txt",
+        "model": "model.pt",
+        "losses": "losses.json",
+        "plot_losses": "losses.png",
+        "provenance": "provenance.json",
+    },
     "mesh": {
         "raw": "mesh_raw.ply",
         "mesh": "mesh.ply",
         "stats": "mesh_stats.json",
+        "provenance": "provenance.json",
+    },
+    "texture": {
+        "glb": "mesh_textured.glb",
+        "obj": "mesh_textured.obj",
+        "mtl": "mesh_textured.mtl",
+        "texture": "texture.png",
+        "stats": "texture_stats.json",
+        "preview": "preview.png",
         "provenance": "provenance.json",
     },
     "eval": {

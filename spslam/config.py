@@ -262,6 +262,67 @@ class MeshConfig:
 
 
 @dataclass(frozen=True)
+class RefineConfig:
+    iters: int = 200
+    """K: joint iterations over all frames after the SLAM pass (0 passes the slam outputs
+    through unchanged). On the 40-frame 160x120 generated scene, ATE fell from 0.517 to 0.495 cm
+    at 200 (0.501 at 100); an iteration costs about one mapping iteration of as many rays."""
+    pixels: int = 2048
+    """Rays per iteration, stratified over every frame of the pixel database (pixels / N each,
+    at least one)."""
+    lr_embed: float = 0.004
+    """Learning rate of the voxel embeddings (mapping's)."""
+    lr_plane: float = 0.004
+    """Learning rate of the tri-planes (mapping's)."""
+    lr_decoder: float = 0.001
+    """Learning rate of both decoders (mapping's)."""
+    lr_pose: float = 0.0001
+    """Learning rate of the poses (frame 0 stays fixed: it anchors the world frame). A tenth of
+    mapping's: with every frame moving at once, 0.0005 and 0.001 raised the ATE on the
+    generated scene, 0.0001 lowered it most."""
+    lr_final: float = 0.1
+    """The learning rates fall linearly to this fraction of their value at the last iteration."""
+    optimize_poses: bool = True
+    """Optimise every frame's pose with the map. False refines the map only."""
+    eval_pixels: int = 256
+    """Stored pixels per frame (the first ones: a random sample) on which the loss before and
+    after refinement is measured, with deterministic bin-midpoint samples."""
+    checkpoint_every: int = 50
+    """Save the whole refinement state every this many iterations."""
+    keep_checkpoints: int = 2
+    """Complete checkpoints kept on disk."""
+
+
+@dataclass(frozen=True)
+class TextureConfig:
+    size: int = 2048
+    """Width and height of the square texture atlas, texels."""
+    padding: int = 4
+    """Texels between the charts of the atlas (xatlas), and the seam dilation in texels."""
+    max_faces: int = 10000
+    """Meshes with more faces are decimated (quadric edge collapse) to this many before the UV
+    unwrap: xatlas takes about 0.3 ms per face on 2 CPU cores (3 s at 10k faces, minutes at
+    100k). The textured mesh is the light deliverable, its texture carries the colour detail;
+    mesh.ply keeps the full geometry. 0 keeps every face."""
+    mode: str = "field"
+    """Texel colours: 'field' queries the colour decoder at each texel's surface point;
+    'photometric' projects the input frames with the estimated poses (view angle and distance
+    weighted, depth tested), with the field's colour where no frame sees the texel."""
+    frame_stride: int = 5
+    """Photometric mode: project every frame_stride-th frame."""
+    depth_tolerance: float = 0.03
+    """Photometric mode: a frame sees a texel when its depth there is within this many metres of
+    the texel's depth."""
+    min_cos: float = 0.2
+    """Photometric mode: frames viewing a texel at a larger angle (cosine below this) are
+    ignored."""
+    chunk: int = 65536
+    """Texels per batched field query."""
+    preview_size: int = 512
+    """Edge of each panel of the preview PNG, pixels."""
+
+
+@dataclass(frozen=True)
 class Config:
     seed: int = 0
     """One seed drives every random choice."""
@@ -278,7 +339,9 @@ class Config:
     pixeldb: PixelDBConfig = field(default_factory=PixelDBConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
+    texture: TextureConfig = field(default_factory=TextureConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 

@@ -7,7 +7,9 @@ from pipeline.errors import PipelineError
 from tests.helpers import run_cli, tiny_scene
 
 FAST = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",
-        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint_every=100"]
+        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint_every=100",
+        "refine.iters=4", "refine.pixels=256", "refine.eval_pixels=64", "texture.size=256",
+        "texture.max_faces=2000"]
 
 
 def _sets():
@@ -28,7 +30,8 @@ def test_run_chain_then_rerun_does_nothing(tmp_path, capsys):
     first = _ended(ws)
     metrics = json.loads((ws / "eval" / "metrics.json").read_text())
     assert metrics["reconstruction"] is not None and metrics["ate"]["matched"] == 6
-    for stage in ("ingest", "slam", "mesh", "eval"):
+    assert metrics["inputs"]["estimate_from"] == "refine"
+    for stage in ("ingest", "slam", "refine", "mesh", "texture", "eval"):
         assert first[stage][0] == "done", (stage, first)
     assert (ws / "eval" / "report.html").exists()
     # the workspace alone: ingest is done, so the chain starts after it; nothing is rerun
