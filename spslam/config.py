@@ -146,6 +146,10 @@ class MappingConfig:
     iters_first: int = 300
     """Mapping iterations on the first frame, when the decoders are still untrained (at 100 the
     first map's loss was still 0.39 on the 640x480 generated scene; at 300, 0.016)."""
+    holdout_every: int = 0
+    """0: every frame feeds the map. k > 0: frames with (index + 1) % k == 0 are tracked but
+    neither fused into the volume nor stored in the pixel database, so they never enter mapping
+    (set eval.heldout_every to the same k to measure rendering on unseen views)."""
     n_recent: int = 20
     """Most recent frames always selected."""
     n_covisible: int = 90

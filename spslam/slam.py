@@ -97,8 +97,11 @@ class SpSlam:
         pose, loss, iters = self._track(k, rgb, depth, gt_pose)
         track_ms = (time.perf_counter() - t0) * 1e3
         self.poses = torch.cat([self.poses, pose[None].to(self.poses)])
-        self.field.integrate(depth, self.K, pose, self.encoder, self.cfg)
-        self.pixeldb.add_frame(k, rgb, depth, self.gen)
+        if self.held_out(k):  # tracked only: an empty pixel-database entry, nothing fused
+            self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
+        else:
+            self.field.integrate(depth, self.K, pose, self.encoder, self.cfg)
+            self.pixeldb.add_frame(k, rgb, depth, self.gen)
         self._add_covis_points(k)
         if self.cfg.mapping.strategy == "keyframe" and k % self.cfg.mapping.keyframe_every == 0:
             self.keyframes.append(k)
@@ -108,6 +111,11 @@ class SpSlam:
                            (time.perf_counter() - t1) * 1e3, map_loss, self.field.volume.num_voxels)
         self.stats.append(stats)
         return stats
+
+    def held_out(self, k: int) -> bool:
+        """Whether frame k is held out of the map (``mapping.holdout_every``)."""
+        every = self.cfg.mapping.holdout_every
+        return every > 0 and (k + 1) % every == 0
 
     def _track(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None):
         tc = self.cfg.tracking
@@ -155,6 +163,8 @@ class SpSlam:
                                    self.gen)
         else:
             ids = select_frames(k, covis, mc, self.gen)
+        if mc.holdout_every > 0:
+            ids = ids[[not self.held_out(int(i)) for i in ids]]
         iters = mc.iters_first if k == 0 else mc.iters
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
                        iters=iters,

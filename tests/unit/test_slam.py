@@ -137,3 +137,29 @@ def test_tracking_computes_no_map_gradients(frames):
                       torch.Generator().manual_seed(0), iters=3)
     assert len(res.losses) == 3 and torch.isfinite(res.pose).all()
     assert all(p.requires_grad and p.grad is None for p in params)
+
+
+def test_held_out_frames_never_enter_the_map(frames):
+    """mapping.holdout_every=3: frames 2 and 5 are tracked but store no pixels, are not fused,
+    and are never selected for mapping."""
+    import spslam.slam as slam_mod
+
+    seq, K = frames
+    selected = []
+    real = slam_mod.map_step
+
+    def spy(field, poses, ids, *args, **kwargs):
+        selected.append(ids.tolist())
+        return real(field, poses, ids, *args, **kwargs)
+
+    slam_mod.map_step = spy
+    try:
+        slam = _run(seq, K, ["mapping.holdout_every=3"])
+    finally:
+        slam_mod.map_step = real
+    assert slam.num_frames == 6 and torch.isfinite(slam.poses).all()
+    assert [slam.held_out(k) for k in range(6)] == [False, False, True, False, False, True]
+    for k in range(6):
+        n = slam.pixeldb.frame_pixels(k)[2].numel()
+        assert (n == 0) == slam.held_out(k), (k, n)
+    assert selected and all(2 not in ids and 5 not in ids for ids in selected)
