@@ -3,7 +3,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
-.PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam clean
+.PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam bench-priors \
+	pretrain-encoder clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -38,6 +39,13 @@ bench-ingest:
 
 bench-slam:
 	$(BIN)/python bench/bench_slam.py
+
+bench-priors:
+	PYTHONPATH=. $(BIN)/python bench/bench_priors.py
+
+# Retrain the shipped point-encoder weights from their recipe (deterministic on the CPU).
+pretrain-encoder:
+	$(BIN)/python -m pipeline.cli pretrain-encoder --out spslam/weights/point_encoder.pt
 
 bench-quick:
 	$(BIN)/python bench/bench_slam.py --quick

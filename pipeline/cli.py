@@ -204,6 +204,22 @@ def run_cmd(paths, start, stop, device, recipe, sets, force) -> None:
         click.echo(f"run: report at {workspace.artifact('eval', 'report_html')}")
 
 
+@cli.command("pretrain-encoder")
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Output weights file (.pt); NAME.json, NAME_loss.json and NAME_loss.png go "
+                   "beside it.")
+@click.option("--recipe", "-r", default=None, type=click.Path(path_type=Path),
+              help="Pretraining recipe (default: recipes/pretrain/encoder.yaml, the shipped "
+                   "weights' recipe).")
+@set_opt
+def pretrain_encoder(out: Path, recipe: Path | None, sets) -> None:
+    """Pretrain the point encoder on procedural shapes (seeded, deterministic on the CPU)."""
+    from pipeline.pretraining import run_pretrain
+    from pipeline.recipes import load_pretrain_recipe
+
+    run_pretrain(out, load_pretrain_recipe(recipe, tuple(sets)), log=click.echo)
+
+
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
 def status(ws: Path) -> None:

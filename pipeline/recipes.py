@@ -80,9 +80,9 @@ def parse_overrides(overrides: list[str] | tuple[str, ...]) -> dict:
     return out
 
 
-def build_config(data: dict, source: str) -> Config:
+def build_config(data: dict, source: str, cls: type = Config):
     try:
-        return from_dict(data)
+        return from_dict(data, cls)
     except ConfigError as e:
         raise RecipeError(f"{source}: {e}") from None
 
@@ -102,3 +102,20 @@ def load_saved(path: Path, overrides: list[str] | tuple[str, ...] = ()) -> Confi
 
 def dump_config(cfg: Config) -> str:
     return yaml.safe_dump(to_dict(cfg), sort_keys=True)
+
+
+PRETRAIN_RECIPE = RECIPES_DIR / "pretrain" / "encoder.yaml"
+"""The point-encoder pretraining recipe the shipped weights were trained with."""
+
+
+def load_pretrain_recipe(path: str | Path | None = None,
+                         overrides: list[str] | tuple[str, ...] = ()):
+    """A :class:`spslam.pretrain.PretrainConfig` from a YAML file (default
+    :data:`PRETRAIN_RECIPE`; no inheritance) and ``--set`` overrides."""
+    from spslam.pretrain import PretrainConfig
+
+    path = Path(path) if path is not None else PRETRAIN_RECIPE
+    if not path.is_file():
+        raise RecipeError(f"{path}: no such pretraining recipe file")
+    data = _merge(_read_yaml(path), parse_overrides(overrides))
+    return build_config(data, str(path), PretrainConfig)

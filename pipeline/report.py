@@ -23,7 +23,8 @@ import numpy as np  # noqa: E402
 
 from pipeline.workspace import ARTIFACTS  # noqa: E402
 
-__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors", "write_report",
+__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors", "plot_curves",
+           "write_report",
            "metric_rows", "write_outputs", "headline"]
 
 _AXES = "xyz"
@@ -123,6 +124,22 @@ def plot_mesh_errors(path: Path, points, dist_m, threshold_m: float) -> Path:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(f"Reconstruction accuracy, top view ({_AXES[a]}-{_AXES[b]})")
     ax.legend(loc="upper right", fontsize=8, markerscale=4)
+    return _save(fig, path)
+
+
+def plot_curves(path: Path, series: dict, xlabel: str, ylabel: str, title: str,
+                logx: bool = False) -> Path:
+    """Line plot of named curves: ``series`` maps a legend label to ``(x, y)`` sequences."""
+    fig, ax = plt.subplots(figsize=(7.5, 4.6))
+    for label, (x, y) in series.items():
+        ax.plot(np.asarray(x, float), np.asarray(y, float), "o-", ms=3, lw=1.3, label=label)
+    if logx:
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
     return _save(fig, path)
 
 

@@ -47,8 +47,15 @@ class EncoderConfig:
     hidden: int = 64
     """Width of the point encoder's hidden layers (3 FC layers: 6 -> 64 -> 64 -> 64 -> 8)."""
     weights: str = "shipped"
-    """'shipped' for the package's pretrained weights, 'random' for a seeded random encoder
-    (ablation), or a path to a weights file."""
+    """'shipped' for the package's pretrained weights (spslam/weights/point_encoder.pt, checked
+    against the sha256 in point_encoder.json), 'random' for a seeded random encoder, or a path to
+    a weights file written by ``spslam-pipeline pretrain-encoder``."""
+    init: str = "encoder"
+    """How new voxel-corner embeddings start: 'encoder' (the paper: encoded scene priors, fused)
+    or 'normal' (the ablation: every allocated corner gets a seeded N(0, init_std) embedding and
+    nothing is encoded or fused)."""
+    init_std: float = 0.01
+    """Standard deviation of the 'normal' embedding init."""
     full_weight_points: int = 32
     """A corner's frame weight is min(n / full_weight_points, 1), with n the points pooled there."""
     normal_radius_px: int = 2
@@ -308,9 +315,10 @@ def _build(cls: type, data: dict, where: str = "") -> Any:
     return cls(**kwargs)
 
 
-def from_dict(data: dict) -> Config:
-    """Build a Config from nested plain data; missing keys take the paper's defaults."""
-    return _build(Config, data or {})
+def from_dict(data: dict, cls: type = Config) -> Any:
+    """Build a Config (or another config dataclass ``cls``) from nested plain data; missing keys
+    take the defaults."""
+    return _build(cls, data or {})
 
 
 def to_dict(cfg: Any) -> dict:

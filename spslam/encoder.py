@@ -6,23 +6,30 @@ from the point to the corner in voxel units (``corner - point / voxel_size``, ea
 the point's world normal. Its outputs are mean-pooled per corner; a corner's frame weight is
 ``min(n / full_weight_points, 1)`` with n the points pooled there.
 
-The pretrained weights will ship as ``spslam/weights/point_encoder.pt`` (a state dict of
-:class:`PointEncoder`, optionally wrapped as ``{"state_dict": ..., "config": ...}``). Until then
-``load_encoder("shipped", seed)`` warns and returns a seeded random encoder.
+The pretrained weights ship as ``spslam/weights/point_encoder.pt`` (``{"state_dict": ...,
+"config": ...}``, written by :func:`save_encoder`) with a sidecar ``point_encoder.json`` that
+records the training config, seed, validation losses and the file's sha256. :func:`load_encoder`
+checks that hash (when a sidecar exists; the shipped weights must have one) and the layer shapes,
+and raises :class:`EncoderWeightsError` on a mismatch. ``spslam.pretrain`` trains them.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 import math
-import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
+from .geometry import depth_to_camera_points, normals_from_depth, pose_to_rt
 from .volume import CORNER_OFFSETS, pack_coords, point_voxels
 
-__all__ = ["PointEncoder", "encode_frame", "load_encoder", "seeded_init_", "SHIPPED_WEIGHTS"]
+__all__ = ["PointEncoder", "EncoderWeightsError", "frame_points", "corner_pairs", "encode_frame",
+           "load_encoder", "save_encoder", "sidecar", "file_sha256", "seeded_init_",
+           "SHIPPED_WEIGHTS"]
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "point_encoder.pt"
 """Where the pretrained point-encoder weights are shipped."""
@@ -68,6 +75,66 @@ class PointEncoder(nn.Module):
         return self.net(x)
 
 
+class EncoderWeightsError(ValueError):
+    """A point-encoder weights file is missing, damaged, fails its hash or does not fit the
+    architecture. ``str(e)`` is one line naming the file and the problem."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path, self.problem = str(path), problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+def frame_points(depth: Tensor, K: Tensor, T: Tensor, min_depth: float, max_depth: float,
+                 normal_radius_px: int, pixel_stride: int = 1) -> tuple[Tensor, Tensor]:
+    """The world points and normals of a depth frame that the encoder sees.
+
+    Back-projects the valid pixels (``min_depth < D <= max_depth``), estimates camera-frame
+    normals by finite differences (:func:`spslam.geometry.normals_from_depth`, radius
+    ``normal_radius_px``), keeps every ``pixel_stride``-th pixel per axis with a valid normal and
+    moves both to the world frame.
+
+    Args:
+        depth: (H, W) metres; K: (3, 3); T: camera-to-world (4, 4) or (7,).
+    Returns:
+        points (N, 3), normals (N, 3) unit, world frame, float32.
+    """
+    dev = depth.device
+    depth = depth.to(torch.float32)
+    pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth)
+    nrm = normals_from_depth(pts, normal_radius_px, valid)
+    keep = valid & (nrm.abs().sum(-1) > 0)
+    s = max(int(pixel_stride), 1)
+    if s > 1:
+        sub = torch.zeros_like(keep)
+        sub[::s, ::s] = True
+        keep &= sub
+    R, t = pose_to_rt(T.to(dev, torch.float32))
+    return pts[keep] @ R.transpose(0, 1) + t, nrm[keep] @ R.transpose(0, 1)
+
+
+def corner_pairs(points: Tensor, normals: Tensor, voxel_size: float
+                 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The (point, corner) pairs of a frame, before encoding.
+
+    Args:
+        points: (N, 3) world points; normals: (N, 3) world normals (same dtype).
+    Returns:
+        corner_keys (K,) sorted unique int64, inverse (N'*8,) the corner row of each pair (point
+        p's 8 pairs at ``8p .. 8p+7``, corners in :data:`CORNER_OFFSETS` order), counts (K,)
+        pairs per corner, frac (N', 3) positions inside the voxels, normals (N', 3); N' keeps the
+        finite points.
+    """
+    if points.ndim != 2 or points.shape[-1] != 3 or normals.shape != points.shape:
+        raise ValueError(f"points and normals must both have shape (N, 3), got "
+                         f"{tuple(points.shape)} and {tuple(normals.shape)}")
+    base, frac, finite = point_voxels(points, voxel_size)
+    keep = finite & torch.isfinite(normals).all(-1)
+    base, frac, normals = base[keep], frac[keep], normals[keep]
+    keys = pack_coords(base[:, None, :] + CORNER_OFFSETS.to(base.device)).reshape(-1)
+    uniq, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
+    return uniq, inverse, counts, frac, normals
+
+
 def encode_frame(points: Tensor, normals: Tensor, voxel_size: float, encoder: PointEncoder,
                  full_weight_points: int = 32) -> tuple[Tensor, Tensor, Tensor]:
     """Encode one frame's points into codes at the corners of their voxels.
@@ -82,18 +149,10 @@ def encode_frame(points: Tensor, normals: Tensor, voxel_size: float, encoder: Po
         weights (K,) = min(n / full_weight_points, 1). Differentiable w.r.t. the encoder.
         Non-finite points are dropped; N = 0 gives K = 0.
     """
-    if points.ndim != 2 or points.shape[-1] != 3 or normals.shape != points.shape:
-        raise ValueError(f"points and normals must both have shape (N, 3), got "
-                         f"{tuple(points.shape)} and {tuple(normals.shape)}")
     ref = next(encoder.parameters())
-    points, normals = points.to(ref), normals.to(ref)
-    base, frac, finite = point_voxels(points, voxel_size)
-    keep = finite & torch.isfinite(normals).all(-1)
-    base, frac, normals = base[keep], frac[keep], normals[keep]
-    offsets = CORNER_OFFSETS.to(base.device)
-    keys = pack_coords(base[:, None, :] + offsets).reshape(-1)  # (N*8,)
-    uniq, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
-    off = offsets.to(frac.dtype)
+    uniq, inverse, counts, frac, normals = corner_pairs(points.to(ref), normals.to(ref),
+                                                        voxel_size)
+    off = CORNER_OFFSETS.to(frac.device, frac.dtype)
     sums = ref.new_zeros(uniq.numel(), encoder.embed_dim)
     for start in range(0, frac.shape[0], _CHUNK):
         f, n = frac[start:start + _CHUNK], normals[start:start + _CHUNK]
@@ -106,31 +165,88 @@ def encode_frame(points: Tensor, normals: Tensor, voxel_size: float, encoder: Po
     return uniq, codes, weights
 
 
+# ----------------------------------------------------------------------------- weights files
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def sidecar(path: str | Path) -> Path:
+    """The JSON record beside a weights file: ``point_encoder.pt`` -> ``point_encoder.json``."""
+    return Path(path).with_suffix(".json")
+
+
+def save_encoder(path: str | Path, encoder: PointEncoder, record: dict) -> str:
+    """Write ``{"state_dict", "config"}`` to ``path`` and ``record`` plus the file's sha256 and
+    the architecture to :func:`sidecar` (both byte-for-byte reproducible for the same weights:
+    serialised in memory, keys sorted). Returns the sha256."""
+    arch = {"hidden": encoder.hidden, "embed_dim": encoder.embed_dim}
+    state = {k: v.detach().cpu().clone() for k, v in encoder.state_dict().items()}
+    buf = io.BytesIO()
+    torch.save({"state_dict": state, "config": arch}, buf)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(buf.getvalue())
+    digest = hashlib.sha256(buf.getvalue()).hexdigest()
+    meta = {**record, "architecture": arch, "weights_file": path.name, "sha256": digest}
+    sidecar(path).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return digest
+
+
+def _check_hash(path: Path, required: bool) -> None:
+    side = sidecar(path)
+    if not side.is_file():
+        if required:
+            raise EncoderWeightsError(path, f"no hash record {side.name} beside the weights")
+        return
+    try:
+        expected = json.loads(side.read_text())["sha256"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise EncoderWeightsError(side, "unreadable hash record (no 'sha256' entry)") from None
+    actual = file_sha256(path)
+    if actual != expected:
+        raise EncoderWeightsError(path, f"sha256 {actual[:12]}... does not match "
+                                        f"{side.name} ({str(expected)[:12]}...)")
+
+
+def _read_state(path: Path, enc: PointEncoder) -> dict:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a damaged or foreign file: any unpickling / zip error
+        raise EncoderWeightsError(path, f"unreadable weights file ({type(e).__name__})") from None
+    if isinstance(state, dict) and "state_dict" in state:
+        state = state["state_dict"]
+    want = {k: tuple(v.shape) for k, v in enc.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state.items()} if isinstance(state, dict) else {}
+    if got != want:
+        diff = sorted(set(want) ^ set(got)) or [k for k in want if want[k] != got[k]]
+        k = diff[0]
+        raise EncoderWeightsError(path, f"does not fit the encoder architecture (6 -> "
+                                        f"{enc.hidden} x3 -> {enc.embed_dim}): '{k}' is "
+                                        f"{got.get(k, 'missing')}, expected "
+                                        f"{want.get(k, 'absent')}")
+    return state
+
+
 def load_encoder(spec: str, seed: int, device: torch.device | str = "cpu", hidden: int = 64,
                  embed_dim: int = 8) -> PointEncoder:
     """Build the point encoder.
 
     Args:
-        spec: 'random' (seeded random init, the ablation), 'shipped' (the package's pretrained
-            weights at :data:`SHIPPED_WEIGHTS`; a seeded random encoder with a warning while none
-            ship), or a path to a state-dict file (loaded with ``weights_only=True``).
+        spec: 'shipped' (the package's pretrained weights at :data:`SHIPPED_WEIGHTS`, checked
+            against their sidecar hash), 'random' (a seeded random encoder), or a path to a
+            weights file (its sidecar hash is checked when there is one).
         seed: seed of the random init.
     Returns:
         the encoder in eval mode on ``device``.
+    Raises:
+        EncoderWeightsError: missing or unreadable file, hash mismatch, wrong layer shapes.
     """
     enc = seeded_init_(PointEncoder(hidden, embed_dim), seed)
-    if spec == "random":
-        pass
-    elif spec == "shipped" and not SHIPPED_WEIGHTS.exists():
-        warnings.warn("no pretrained point-encoder weights ship with this package yet "
-                      f"({SHIPPED_WEIGHTS} is missing): using a seeded random encoder, so the "
-                      "scene priors are NOT pretrained", RuntimeWarning, stacklevel=2)
-    else:
+    if spec != "random":
         path = SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
         if not path.is_file():
-            raise FileNotFoundError(f"point-encoder weights not found: {path}")
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        if isinstance(state, dict) and "state_dict" in state:
-            state = state["state_dict"]
-        enc.load_state_dict(state)
+            raise EncoderWeightsError(path, "point-encoder weights file not found")
+        _check_hash(path, required=spec == "shipped")
+        enc.load_state_dict(_read_state(path, enc))
     return enc.to(device).eval()

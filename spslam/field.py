@@ -20,8 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from .config import Config, MappingConfig
-from .encoder import PointEncoder, encode_frame, seeded_init_
-from .geometry import depth_to_camera_points, normals_from_depth, pose_to_rt
+from .encoder import PointEncoder, corner_pairs, encode_frame, frame_points, seeded_init_
 from .triplane import Triplane
 from .volume import SparseVolume, dilate_keys, unpack_keys
 
@@ -102,42 +101,40 @@ class SceneField(nn.Module):
 
     @torch.no_grad()
     def integrate(self, depth: Tensor, K: Tensor, T: Tensor, encoder: PointEncoder,
-                  cfg: Config | None = None) -> IntegrateStats:
+                  cfg: Config | None = None, generator: torch.Generator | None = None
+                  ) -> IntegrateStats:
         """Encode a depth frame and fuse it into the volume; grow the tri-plane to cover it.
 
-        Back-projects the valid pixels (``cfg.volume.min_depth < D <= max_depth``), estimates
-        camera-frame normals (radius ``cfg.encoder.normal_radius_px``), keeps every
-        ``pixel_stride``-th pixel with a valid normal, encodes in the world frame, fuses
-        (``cfg.volume.fusion``), allocates the dilation band (``band_voxels``) and grows the
-        planes (with ``cfg.triplane.grow_margin``) when the new band leaves their box.
+        The encoder sees :func:`spslam.encoder.frame_points` (valid pixels, normals of radius
+        ``cfg.encoder.normal_radius_px``, every ``pixel_stride``-th pixel) in the world frame; the
+        codes are fused (``cfg.volume.fusion``), the dilation band (``band_voxels``) allocated and
+        the planes grown (with ``cfg.triplane.grow_margin``) when the band leaves their box. With
+        ``cfg.encoder.init == 'normal'`` nothing is encoded: every newly allocated corner gets a
+        N(0, init_std) embedding drawn from ``generator``.
 
         Args:
             depth: (H, W) metres; K: (3, 3); T: camera-to-world (4, 4) or (7,).
             cfg: defaults to the field's config.
+            generator: CPU generator of the 'normal' init.
         """
         cfg = self.cfg if cfg is None else cfg
         dev = self.volume.keys.device
-        depth = depth.to(dev, torch.float32)
-        pts, valid = depth_to_camera_points(depth, K.to(dev), cfg.volume.min_depth,
-                                            cfg.volume.max_depth)
-        nrm = normals_from_depth(pts, cfg.encoder.normal_radius_px, valid)
-        keep = valid & (nrm.abs().sum(-1) > 0)
-        s = max(int(cfg.encoder.pixel_stride), 1)
-        if s > 1:
-            sub = torch.zeros_like(keep)
-            sub[::s, ::s] = True
-            keep &= sub
-        R, t = pose_to_rt(T.to(dev, torch.float32))
-        p_w = pts[keep] @ R.transpose(0, 1) + t
-        n_w = nrm[keep] @ R.transpose(0, 1)
-        keys, codes, weights = encode_frame(p_w, n_w, cfg.volume.voxel_size, encoder,
-                                            cfg.encoder.full_weight_points)
-        n_new = self.volume.fuse(keys, codes, weights, fusion=cfg.volume.fusion)
+        v, e = cfg.volume, cfg.encoder
+        p_w, n_w = frame_points(depth.to(dev), K, T, v.min_depth, v.max_depth,
+                                e.normal_radius_px, e.pixel_stride)
+        if e.init == "normal":
+            keys = corner_pairs(p_w, n_w, v.voxel_size)[0]
+            n_new = 0
+        else:
+            keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,
+                                                e.full_weight_points)
+            n_new = self.volume.fuse(keys, codes, weights, fusion=v.fusion)
         remap = None
         if keys.numel():
-            band = dilate_keys(keys, cfg.volume.band_voxels)
-            n_new += self.volume.allocate(band)
-            ijk = unpack_keys(band).to(torch.float64) * cfg.volume.voxel_size
+            band = dilate_keys(keys, v.band_voxels)
+            std = e.init_std if e.init == "normal" else 0.0
+            n_new += self.volume.allocate(band, std, generator)
+            ijk = unpack_keys(band).to(torch.float64) * v.voxel_size
             bmin, bmax = ijk.min(0).values, ijk.max(0).values
             if not self.triplane.covers(bmin, bmax):
                 m = cfg.triplane.grow_margin

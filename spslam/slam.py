@@ -66,6 +66,9 @@ class SpSlam:
         self.width, self.height = width, height
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.field = SceneField(cfg, self.device)
+        if cfg.encoder.init not in ("encoder", "normal"):
+            raise ValueError(f"encoder.init must be 'encoder' or 'normal', got "
+                             f"'{cfg.encoder.init}'")
         self.encoder = load_encoder(cfg.encoder.weights, cfg.seed, self.device, cfg.encoder.hidden,
                                     cfg.volume.embed_dim)
         self.pixeldb = PixelDB(cfg.pixeldb.per_frame, self.device,
@@ -96,7 +99,7 @@ class SpSlam:
         pose, loss, iters = self._track(k, rgb, depth, gt_pose)
         track_ms = (time.perf_counter() - t0) * 1e3
         self.poses = torch.cat([self.poses, pose[None].to(self.poses)])
-        self.field.integrate(depth, self.K, pose, self.encoder, self.cfg)
+        self.field.integrate(depth, self.K, pose, self.encoder, self.cfg, self.gen)
         self.pixeldb.add_frame(k, rgb, depth, self.gen)
         self._add_covis_points(k)
         if self.cfg.mapping.strategy == "keyframe" and k % self.cfg.mapping.keyframe_every == 0:

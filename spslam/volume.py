@@ -191,15 +191,19 @@ class SparseVolume(nn.Module):
         return n_new
 
     @torch.no_grad()
-    def allocate(self, keys: Tensor) -> int:
+    def allocate(self, keys: Tensor, init_std: float = 0.0,
+                 generator: torch.Generator | None = None) -> int:
         """Allocate the corners among ``keys`` (any shape, int64) that are missing, with zero
-        embedding and zero weight. Returns the number of corners appended."""
+        weight and a zero embedding, or with ``init_std > 0`` one drawn from N(0, init_std) with
+        the CPU ``generator`` (in sorted key order). Returns the number of corners appended."""
         keys = torch.unique(keys.to(self.keys.device).long().reshape(-1))
         _, found = self.lookup(keys)
         new = keys[~found]
         if new.numel():
-            self._append(new, torch.zeros(new.numel(), self.embed_dim),
-                         torch.zeros(new.numel()))
+            emb = torch.zeros(new.numel(), self.embed_dim)
+            if init_std > 0:
+                emb = torch.randn(new.numel(), self.embed_dim, generator=generator) * init_std
+            self._append(new, emb, torch.zeros(new.numel()))
         return int(new.numel())
 
     # ----------------------------------------------------------------- query

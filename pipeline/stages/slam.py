@@ -21,13 +21,14 @@ import numpy as np
 import torch
 
 from pipeline.checkpoints import load_latest, save_checkpoint
-from pipeline.errors import StageError
+from pipeline.errors import InputError, StageError
 from pipeline.mcap_io import ScanReader, ScanWriter
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import write_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
+from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError, file_sha256
 from spslam.slam import SpSlam
 
 SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
@@ -45,14 +46,21 @@ class SlamResult:
 
 
 def stage_config(cfg: Config) -> dict:
-    """The parts of the config that change the slam stage's result."""
+    """The parts of the config that change the slam stage's result, with the sha256 of the
+    encoder weights file it names (so retrained weights rerun the stage)."""
     full = to_dict(cfg)
-    return {k: full[k] for k in SLAM_SECTIONS}
+    out = {k: full[k] for k in SLAM_SECTIONS}
+    spec = cfg.encoder.weights
+    path = SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
+    out["encoder_sha256"] = file_sha256(path) if spec != "random" and path.is_file() else None
+    return out
 
 
 def _setup_torch(cfg: Config) -> None:
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise StageError(f"device '{cfg.device}' requested but CUDA is not available")
+    if cfg.encoder.init not in ("encoder", "normal"):
+        raise StageError(f"encoder.init must be 'encoder' or 'normal'; got '{cfg.encoder.init}'")
     if cfg.slam.threads > 0:
         torch.set_num_threads(cfg.slam.threads)
     torch.use_deterministic_algorithms(cfg.slam.deterministic, warn_only=True)
@@ -60,7 +68,10 @@ def _setup_torch(cfg: Config) -> None:
 
 def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
     K = torch.tensor(reader.info.K, dtype=torch.float32)
-    slam = SpSlam(cfg, K, reader.info.width, reader.info.height)
+    try:
+        slam = SpSlam(cfg, K, reader.info.width, reader.info.height)
+    except EncoderWeightsError as e:
+        raise InputError(e.path, e.problem) from None
     start, timestamps = 0, []
     resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device)
     if resumed is not None:

@@ -113,3 +113,25 @@ def test_slam_tracks_a_tiny_generated_sequence(tmp_path, capsys):
     assert res.matched == 20
     assert travelled > 0.1  # the camera really moves
     assert res.rmse < 0.015, f"ATE {res.rmse * 100:.2f} cm over {travelled * 100:.0f} cm of path"
+
+
+def test_bad_encoder_weights_are_one_line(tmp_path, capsys):
+    from spslam.encoder import load_encoder, save_encoder
+
+    _, ws = _ingested(tmp_path, capsys, frames=2)
+    bad = tmp_path / "enc.pt"
+    save_encoder(bad, load_encoder("random", 0), {"seed": 0})
+    bad.write_bytes(bad.read_bytes()[:-1] + b"x")
+    code, _, err = run_cli(capsys, "slam", ws, *FAST, "--set", f"encoder.weights={bad}")
+    assert_one_line_error(code, err, "enc.pt", "sha256")
+    code, _, err = run_cli(capsys, "slam", ws, *FAST, "--set", "encoder.init=zeros")
+    assert_one_line_error(code, err, "encoder.init")
+
+
+def test_random_embedding_ablation_runs(tmp_path, capsys):
+    _, ws = _ingested(tmp_path, capsys, frames=2)
+    code, _, err = run_cli(capsys, "slam", ws, *FAST, "--set", "encoder.init=normal",
+                           "--set", "tracking.enabled=false")
+    assert code == 0, err
+    emb = _model(ws)["volume.embeddings"]
+    assert emb.shape[0] > 0 and 0.005 < float(emb.std()) < 0.05

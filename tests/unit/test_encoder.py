@@ -1,11 +1,13 @@
-import warnings
+import json
 
 import pytest
 import torch
 from torch.autograd import gradcheck
 
 from spslam import encoder as encmod
-from spslam.encoder import PointEncoder, encode_frame, load_encoder, seeded_init_
+from spslam.encoder import (SHIPPED_WEIGHTS, EncoderWeightsError, PointEncoder, encode_frame,
+                            file_sha256, frame_points, load_encoder, save_encoder, seeded_init_,
+                            sidecar)
 from spslam.volume import CORNER_OFFSETS, pack_coords
 
 VS = 0.04
@@ -97,26 +99,72 @@ def test_chunked_encoding_matches(monkeypatch):
     assert torch.equal(ref[0], out[0]) and torch.allclose(ref[1], out[1], atol=1e-6)
 
 
-def test_load_encoder_seeded_random_shipped_and_path(tmp_path, monkeypatch):
+def test_load_encoder_seeded_random_and_path(tmp_path):
     a, b, c = load_encoder("random", 3), load_encoder("random", 3), load_encoder("random", 4)
     x = torch.rand(4, 6)
     assert torch.equal(a(x), b(x)) and not torch.equal(a(x), c(x))
     assert not a.training
-    monkeypatch.setattr(encmod, "SHIPPED_WEIGHTS", tmp_path / "missing.pt")
-    with pytest.warns(RuntimeWarning, match="NOT pretrained"):
-        s = load_encoder("shipped", 3)
-    assert torch.equal(s(x), a(x))
     path = tmp_path / "enc.pt"
-    torch.save({"state_dict": c.state_dict(), "config": {"hidden": 64}}, path)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        d = load_encoder(str(path), 0)
-    assert torch.equal(d(x), c(x))
-    torch.save(c.state_dict(), path)
-    monkeypatch.setattr(encmod, "SHIPPED_WEIGHTS", path)
-    assert torch.equal(load_encoder("shipped", 0)(x), c(x))
-    with pytest.raises(FileNotFoundError):
+    torch.save({"state_dict": c.state_dict(), "config": {"hidden": 64}}, path)  # no sidecar
+    assert torch.equal(load_encoder(str(path), 0)(x), c(x))
+    torch.save(c.state_dict(), path)  # a bare state dict
+    assert torch.equal(load_encoder(str(path), 0)(x), c(x))
+    with pytest.raises(EncoderWeightsError, match="nope.pt: point-encoder weights file not found"):
         load_encoder(str(tmp_path / "nope.pt"), 0)
+
+
+def test_shipped_weights_load_with_their_hash():
+    rec = json.loads(sidecar(SHIPPED_WEIGHTS).read_text())
+    assert rec["sha256"] == file_sha256(SHIPPED_WEIGHTS)
+    assert SHIPPED_WEIGHTS.stat().st_size < 1_000_000
+    assert rec["architecture"] == {"hidden": 64, "embed_dim": 8} and "seed" in rec
+    assert rec["val_l1"][-1] < rec["val_l1"][0]
+    enc = load_encoder("shipped", 0)
+    assert not torch.equal(enc.net[0].weight, load_encoder("random", 0).net[0].weight)
+
+
+def test_wrong_hash_is_a_clear_error(tmp_path, monkeypatch):
+    path = tmp_path / "w.pt"
+    save_encoder(path, load_encoder("random", 1), {"seed": 1})
+    assert load_encoder(str(path), 0) is not None
+    data = bytearray(path.read_bytes())
+    data[-30] ^= 0xFF  # one flipped byte
+    path.write_bytes(bytes(data))
+    with pytest.raises(EncoderWeightsError, match=r"w.pt: sha256 .* does not match w.json"):
+        load_encoder(str(path), 0)
+    monkeypatch.setattr(encmod, "SHIPPED_WEIGHTS", path)
+    with pytest.raises(EncoderWeightsError, match="does not match"):
+        load_encoder("shipped", 0)
+    save_encoder(path, load_encoder("random", 1), {"seed": 1})
+    sidecar(path).unlink()
+    with pytest.raises(EncoderWeightsError, match="no hash record w.json"):
+        load_encoder("shipped", 0)  # the shipped weights must carry their hash
+
+
+def test_wrong_architecture_is_a_clear_error(tmp_path):
+    path = tmp_path / "small.pt"
+    save_encoder(path, seeded_init_(PointEncoder(hidden=32), 0), {"seed": 0})
+    with pytest.raises(EncoderWeightsError, match=r"small.pt: does not fit the encoder "
+                                                  r"architecture .*net.0.weight"):
+        load_encoder(str(path), 0)
+    assert load_encoder(str(path), 0, hidden=32).hidden == 32
+    path.write_bytes(b"not a torch file")
+    sidecar(path).unlink()
+    with pytest.raises(EncoderWeightsError, match="unreadable weights file"):
+        load_encoder(str(path), 0)
+
+
+def test_frame_points_back_project_a_plane():
+    K = torch.tensor([[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]])
+    T = torch.eye(4)
+    T[:3, 3] = torch.tensor([1.0, 2.0, 3.0])
+    p, n = frame_points(torch.full((24, 32), 2.0), K, T, 0.1, 10.0, 2)
+    assert p.shape == ((24 - 4) * (32 - 4), 3) and n.shape == p.shape
+    assert torch.allclose(p[:, 2], torch.full((p.shape[0],), 5.0))
+    assert torch.allclose(n, torch.tensor([0.0, 0.0, -1.0]).expand_as(n))
+    p2, _ = frame_points(torch.full((24, 32), 2.0), K, T, 0.1, 10.0, 2, pixel_stride=2)
+    assert p2.shape[0] == 10 * 14
+    assert frame_points(torch.zeros(24, 32), K, T, 0.1, 10.0, 2)[0].shape == (0, 3)
 
 
 def test_seeded_init_device_independent_values():

@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from spslam.config import Config, VolumeConfig
+from spslam.config import Config, EncoderConfig, VolumeConfig
 from spslam.encoder import load_encoder
 from spslam.field import SceneField, mlp
 from spslam.geometry import matrix_to_pose7, pixel_rays
@@ -110,6 +110,22 @@ def test_integrate_pose7_equals_matrix_and_fusion(encoder):
     cfg = dataclasses.replace(Config(seed=0), volume=VolumeConfig(fusion=False))
     b.integrate(plane_depth(), K, pose(), encoder, cfg)
     assert torch.equal(b.volume.weights, w1)
+
+
+def test_normal_init_allocates_the_same_corners_with_random_embeddings(encoder):
+    a = SceneField(Config(seed=0))
+    a.integrate(plane_depth(), K, pose(), encoder)
+    cfg = dataclasses.replace(Config(seed=0), encoder=EncoderConfig(init="normal"))
+    b, c = SceneField(cfg), SceneField(cfg)
+    b.integrate(plane_depth(), K, pose(), encoder, generator=torch.Generator().manual_seed(1))
+    c.integrate(plane_depth(), K, pose(), encoder, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(torch.sort(a.volume.keys).values, torch.sort(b.volume.keys).values)
+    emb = b.volume.embeddings.detach()
+    assert torch.equal(emb, c.volume.embeddings.detach())  # seeded
+    assert (b.volume.weights == 0).all() and (emb != 0).all()
+    assert abs(float(emb.std()) - 0.01) < 0.001 and abs(float(emb.mean())) < 0.001
+    b.integrate(plane_depth(), K, pose(), encoder, generator=torch.Generator().manual_seed(2))
+    assert torch.equal(b.volume.embeddings.detach(), emb)  # seen corners are never overwritten
 
 
 def test_gradcheck_through_field_embeddings_and_planes(encoder):

@@ -74,8 +74,9 @@ def test_keyframe_strategy(frames):
 
 def test_fusion_off_only_inserts(frames):
     seq, K = frames
-    on = _run(seq, K, n=3)
-    off = _run(seq, K, ["volume.fusion=false"], n=3)
+    # ground-truth poses: the same corners are allocated, only their fusion differs
+    on = _run(seq, K, ["tracking.enabled=false"], n=3)
+    off = _run(seq, K, ["tracking.enabled=false", "volume.fusion=false"], n=3)
     assert on.field.volume.num_corners == off.field.volume.num_corners
     assert not torch.equal(on.field.volume.weights, off.field.volume.weights)
 
