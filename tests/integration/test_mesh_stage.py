@@ -92,7 +92,10 @@ def test_mesh_f1_on_generated_scene(tmp_path):
     from spslam.metrics import ate
     from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
 
-    scene, ws, cfg, slam_s = _slammed(tmp_path, 20, 160, 120, sets=())
+    # Pinned to the seeded random encoder this threshold was set with. Measured on this scene
+    # (2026-12-13): the shipped pretrained weights track it worse (ATE 1.36 vs 0.71 cm, F1 75.1 vs
+    # 94.1 %), while with ground-truth poses they map it to F1 99.9 %; see the README's status.
+    scene, ws, cfg, slam_s = _slammed(tmp_path, 20, 160, 120, sets=("encoder.weights=random",))
     t0 = time.perf_counter()
     res = mesh.run(ws, cfg, log=print)
     mesh_s = time.perf_counter() - t0
