@@ -3,9 +3,12 @@
 On a generated noisy scene (60 frames at 320x240 by default), map with the ground-truth poses
 (``tracking.enabled=false``) under three settings:
 
-- ``encoder``: the shipped pretrained point encoder initialises and fuses the embeddings (the paper);
-- ``random``: the same volume (same corners) with seeded N(0, 0.01) embeddings (``encoder.init=normal``);
-- ``fusion-off``: the encoder, but already allocated corners are never updated (``volume.fusion=false``).
+- ``encoder``: the shipped pretrained point encoder initialises and fuses the embeddings (the
+  paper);
+- ``random``: the same volume (same corners) with seeded N(0, 0.01) embeddings
+  (``encoder.init=normal``);
+- ``fusion-off``: the encoder, but already allocated corners (dilation-band corners included) are
+  never updated (``volume.fusion=false``).
 
 For each, the first frame is mapped with the recipe's ``mapping.iters_first`` iterations (the same
 state for every iteration count; the encoder and fusion-off settings share it, as fusion only

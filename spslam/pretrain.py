@@ -1,13 +1,14 @@
 """Pretraining of the point encoder (BNV-Fusion's recipe) on procedural shapes, in memory.
 
 Each training example is one depth view of a random shape (:mod:`spslam.shapes`), clean or with
-Kinect-like noise. It goes through the SLAM pass's own code path: :func:`spslam.encoder.frame_points`
-(back-projection and the finite-difference normals) and :func:`spslam.encoder.encode_frame` (codes
-mean-pooled at the 4 cm voxel corners of the points). Around every encoded corner ``c``,
-``queries_per_corner`` points ``q = c + u * voxel_size`` with ``u`` uniform in [-1, 1]^3 are
-labelled with the shape's exact SDF, truncated at ``truncation`` and normalised by it (the scene
-field's TSDF convention). An auxiliary decoder predicts that TSDF from ``[code_c, u]`` (tanh
-output). Loss: L1 on the normalised TSDF + ``code_reg`` x the mean L2 norm of the codes; Adam.
+Kinect-like noise. It goes through the SLAM pass's own code path:
+:func:`spslam.encoder.frame_points` (back-projection and the finite-difference normals) and
+:func:`spslam.encoder.encode_frame` (codes mean-pooled at the 4 cm voxel corners of the points).
+Around every encoded corner ``c``, ``queries_per_corner`` points ``q = c + u * voxel_size`` with
+``u`` uniform in [-1, 1]^3 are labelled with the shape's exact SDF, truncated at ``truncation``
+and normalised by it (the scene field's TSDF convention). An auxiliary decoder predicts that TSDF
+from ``[code_c, u]`` (tanh output). Loss: L1 on the normalised TSDF + ``code_reg`` x the mean L2
+norm of the codes; Adam.
 
 Determinism: one seed, CPU generators only, ``torch.use_deterministic_algorithms`` and a fixed
 thread count: the same config gives the same weights bit for bit on the same machine.
@@ -182,9 +183,18 @@ def pretrain(cfg: PretrainConfig, progress: Callable[[int, int, float], None] | 
     """
     if cfg.steps < 1 or cfg.views_per_step < 1 or cfg.val_every < 1:
         raise ValueError(f"steps, views_per_step and val_every must be >= 1: {cfg}")
-    t0 = time.perf_counter()
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(max(int(cfg.threads), 1))
     torch.use_deterministic_algorithms(True)
+    try:
+        return _train(cfg, progress)
+    finally:  # leave the process's torch settings as they were
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _train(cfg: PretrainConfig, progress) -> PretrainResult:
+    t0 = time.perf_counter()
     encoder = seeded_init_(PointEncoder(cfg.hidden, cfg.embed_dim), cfg.seed)
     decoder = seeded_init_(mlp(cfg.embed_dim + 3, cfg.decoder_hidden, 2, 1), cfg.seed + 1)
     opt = torch.optim.Adam(list(encoder.parameters()) + list(decoder.parameters()), lr=cfg.lr)

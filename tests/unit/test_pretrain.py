@@ -69,7 +69,9 @@ def test_fixed_batch_is_fitted():
 
 def test_same_seed_same_weights_other_seed_differs(tmp_path):
     cfg = replace(TINY, steps=3, val_every=3)
+    before = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
     a, b, c = pretrain(cfg), pretrain(cfg), pretrain(replace(cfg, seed=1))
+    assert (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == before
     for (k, va), vb in zip(a.encoder.state_dict().items(), b.encoder.state_dict().values()):
         assert torch.equal(va, vb), k
     assert a.val_l1 == b.val_l1
