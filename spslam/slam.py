@@ -67,6 +67,9 @@ class SpSlam:
         self.width, self.height = width, height
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.field = SceneField(cfg, self.device)
+        if cfg.encoder.init not in ("encoder", "normal"):
+            raise ValueError(f"encoder.init must be 'encoder' or 'normal', got "
+                             f"'{cfg.encoder.init}'")
         self.encoder = load_encoder(cfg.encoder.weights, cfg.seed, self.device, cfg.encoder.hidden,
                                     cfg.volume.embed_dim)
         self.pixeldb = PixelDB(cfg.pixeldb.per_frame, self.device,
@@ -100,7 +103,7 @@ class SpSlam:
         if self.held_out(k):  # tracked only: an empty pixel-database entry, nothing fused
             self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
         else:
-            self.field.integrate(depth, self.K, pose, self.encoder, self.cfg)
+            self.field.integrate(depth, self.K, pose, self.encoder, self.cfg, self.gen)
             self.pixeldb.add_frame(k, rgb, depth, self.gen)
         self._add_covis_points(k)
         if self.cfg.mapping.strategy == "keyframe" and k % self.cfg.mapping.keyframe_every == 0:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
+from pipeline.errors import InputError, StageError
 from pipeline.mcap_io import ScanReader, ScanWriter
 from pipeline.models import setup_torch
 from pipeline.progress import progress_bar
@@ -27,6 +28,7 @@ from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import write_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
+from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError, file_sha256
 from spslam.slam import SpSlam
 
 SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
@@ -44,14 +46,22 @@ class SlamResult:
 
 
 def stage_config(cfg: Config) -> dict:
-    """The parts of the config that change the slam stage's result."""
+    """The parts of the config that change the slam stage's result, with the sha256 of the
+    encoder weights file it names (so retrained weights rerun the stage)."""
     full = to_dict(cfg)
-    return {k: full[k] for k in SLAM_SECTIONS}
+    out = {k: full[k] for k in SLAM_SECTIONS}
+    spec = cfg.encoder.weights
+    path = SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
+    out["encoder_sha256"] = file_sha256(path) if spec != "random" and path.is_file() else None
+    return out
 
 
 def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
     K = torch.tensor(reader.info.K, dtype=torch.float32)
-    slam = SpSlam(cfg, K, reader.info.width, reader.info.height)
+    try:
+        slam = SpSlam(cfg, K, reader.info.width, reader.info.height)
+    except EncoderWeightsError as e:
+        raise InputError(e.path, e.problem) from None
     start, timestamps = 0, []
     resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device)
     if resumed is not None:
@@ -110,6 +120,8 @@ def _summary(slam: SpSlam) -> dict:
 def run(ws: Workspace, cfg: Config, force: bool = False,
         log: Callable[[str], None] = print) -> SlamResult:
     """Run the SLAM pass on the workspace's ingested scan."""
+    if cfg.encoder.init not in ("encoder", "normal"):
+        raise StageError(f"encoder.init must be 'encoder' or 'normal'; got '{cfg.encoder.init}'")
     if cfg.mapping.holdout_every < 0 or cfg.mapping.holdout_every == 1:
         raise StageError(f"mapping.holdout_every must be 0 (off) or at least 2; got "
                          f"{cfg.mapping.holdout_every}")
