@@ -127,7 +127,7 @@ class SceneField(nn.Module):
         else:
             keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,
                                                 e.full_weight_points)
-            n_new = self.volume.fuse(keys, codes, weights, fusion=v.fusion)
+            n_new = self.volume.fuse(keys, codes, weights, fusion=v.fusion, mode=v.fusion_mode)
         remap = None
         if keys.numel():
             band = dilate_keys(keys, v.band_voxels)

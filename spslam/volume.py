@@ -113,6 +113,7 @@ class SparseVolume(nn.Module):
         self.register_buffer("keys", torch.zeros(0, dtype=torch.int64, device=device))
         self.register_buffer("weights", torch.zeros(0, dtype=dtype, device=device))
         self.embeddings = nn.Parameter(torch.zeros(0, embed_dim, dtype=dtype, device=device))
+        self.register_buffer("prior", torch.zeros(0, embed_dim, dtype=dtype, device=device))
         self.register_buffer("_sorted_keys", self.keys.clone(), persistent=False)
         self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
         self._vox: tuple[Tensor, Tensor] | None = None  # voxel table, see _voxel_table
@@ -149,18 +150,23 @@ class SparseVolume(nn.Module):
         emb = self.embeddings.detach()
         self.embeddings = nn.Parameter(torch.cat([emb, codes.to(emb)], dim=0),
                                        requires_grad=self.embeddings.requires_grad)
+        self.prior = torch.cat([self.prior, codes.to(self.prior)], dim=0)
         self.keys = torch.cat([self.keys, keys.long()])
         self.weights = torch.cat([self.weights, weights.to(self.weights)])
         self._pending.append(keys.long())
         self._reindex()
 
     @torch.no_grad()
-    def fuse(self, keys: Tensor, codes: Tensor, weights: Tensor, fusion: bool = True) -> int:
+    def fuse(self, keys: Tensor, codes: Tensor, weights: Tensor, fusion: bool = True,
+             mode: str = "average") -> int:
         """Fuse one frame's encoded corners V_m (with weights W_m) into V_g.
 
         Existing corners: ``V_g = (V_g W_g + V_m W_m) / (W_g + W_m)``, ``W_g += W_m`` (unchanged
         where ``W_g + W_m == 0``); with ``fusion=False`` they are left untouched. New corners are
-        appended with their code and weight.
+        appended with their code and weight. The ``prior`` buffer keeps this average of the
+        encoded codes alone; ``mode='residual'`` applies the equation to the prior and moves the
+        embeddings by the prior's change (``V_g += P_new - P_old``), keeping what mapping
+        optimised on top of it; ``mode='average'`` applies it to the embeddings themselves.
 
         Args:
             keys: (M,) unique int64 corner keys; codes: (M, D); weights: (M,) >= 0.
@@ -176,13 +182,21 @@ class SparseVolume(nn.Module):
         codes = codes.to(self.embeddings).detach()
         weights = weights.to(self.weights).detach()
         rows, found = self.lookup(keys)
+        if mode not in ("average", "residual"):
+            raise ValueError(f"fusion mode must be 'average' or 'residual', got {mode!r}")
         if fusion and bool(found.any()):
             r, c, w = rows[found], codes[found], weights[found]
             wg = self.weights[r]
             total = wg + w
-            vg = self.embeddings.data[r]
-            fused = (vg * wg[:, None] + c * w[:, None]) / total.clamp_min(1e-12)[:, None]
-            self.embeddings.data[r] = torch.where(total[:, None] > 0, fused, vg)
+
+            def average(v: Tensor) -> Tensor:
+                fused = (v * wg[:, None] + c * w[:, None]) / total.clamp_min(1e-12)[:, None]
+                return torch.where(total[:, None] > 0, fused, v)
+
+            vg, pg = self.embeddings.data[r], self.prior[r]
+            pn = average(pg)
+            self.embeddings.data[r] = average(vg) if mode == "average" else vg + (pn - pg)
+            self.prior[r] = pn
             self.weights[r] = total
         new = ~found
         n_new = int(new.sum())
@@ -296,7 +310,8 @@ class SparseVolume(nn.Module):
     @property
     def nbytes(self) -> int:
         """Bytes held by the stored tensors (including the lookup index)."""
-        ts = (self.keys, self.weights, self.embeddings, self._sorted_keys, self._sorted_rows)
+        ts = (self.keys, self.weights, self.embeddings, self.prior, self._sorted_keys,
+              self._sorted_rows)
         return sum(t.numel() * t.element_size() for t in ts)
 
     # ----------------------------------------------------------------- state
@@ -320,8 +335,14 @@ class SparseVolume(nn.Module):
         self.weights = wts.to(self.weights).clone()
         self.embeddings = nn.Parameter(emb.to(self.embeddings).clone(),
                                        requires_grad=self.embeddings.requires_grad)
+        prior = state_dict.get(prefix + "prior")  # absent in models saved before it existed
+        if prior is not None and prior.shape != emb.shape:
+            error_msgs.append(f"{prefix}: prior {tuple(prior.shape)} does not match the "
+                              f"embeddings {tuple(emb.shape)}")
+            return
+        self.prior = (emb if prior is None else prior).to(self.embeddings).detach().clone()
         self._reindex()
         self._voxel_count, self._pending = 0, [self.keys]
         for key in state_dict:
-            if key.startswith(prefix) and key[len(prefix):] not in names:
+            if key.startswith(prefix) and key[len(prefix):] not in names + ("prior",):
                 unexpected_keys.append(key)
