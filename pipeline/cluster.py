@@ -63,9 +63,14 @@ def open_client(scheduler: str, spec: BatchSpec, needs_gpu: bool = False) -> Ite
     with contextlib.ExitStack() as stack:
         if scheduler == "local":
             n = spec.workers or os.cpu_count() or 1
+            environ = dict(os.environ)
             cluster = stack.enter_context(LocalCluster(
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                 resources={GPU: 1} if needs_gpu else None))
+            # LocalCluster leaves OMP_NUM_THREADS=1 (its workers' setting) in this process's
+            # environment; processes started from here later would inherit it.
+            os.environ.clear()
+            os.environ.update(environ)
             client = stack.enter_context(Client(cluster))
         elif scheduler == "slurm":
             cluster = stack.enter_context(slurm_cluster(spec.slurm))

@@ -49,13 +49,14 @@ def test_archive_holds_the_scan_and_verifies(archived, capsys):
     names = _names(archive)
     for want in ("manifest.json", "config.yaml", "versions.json", "SHA256SUMS",
                  "ingest/scan.mcap", "slam/trajectory.txt", "slam/model.pt", "mesh/mesh.ply",
-                 "eval/metrics.json", "eval/report.md"):
+                 "refine/trajectory.txt", "texture/mesh_textured.glb", "eval/metrics.json",
+                 "eval/report.md"):
         assert want in names, want
     assert names[-1] == "SHA256SUMS"
     assert not any(n.startswith(".") or "/." in n for n in names)
     code, out, err = run_cli(capsys, "verify", archive)
     assert code == 0, err
-    assert f"{len(names)} members" in out and "ingest, slam, mesh, eval" in out
+    assert f"{len(names)} members" in out and "ingest, slam, refine, mesh, texture, eval" in out
 
 
 @pytest.mark.parametrize("member", ["ingest/scan.mcap", "slam/trajectory.txt", "mesh/mesh.ply",

@@ -2,6 +2,7 @@
 no work, and an external ``dask scheduler`` / ``dask worker`` pair."""
 
 import json
+import os
 
 import yaml
 
@@ -31,8 +32,12 @@ def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
     spec = _batch_file(tmp_path, [_scan("a", good[0]), _scan("b", good[1], to="slam"),
                                   _scan("c", bad)], workers=2, retries=1)
     root = tmp_path / "out"
+    environ = dict(os.environ)
     code, out, err = run_cli(capsys, "batch", spec, "--out", root)
     assert_one_line_error(code, err, "1 scan(s) failed", "c")
+    # the embedded cluster leaves no worker settings (OMP_NUM_THREADS=1) in this process: later
+    # subprocesses would run with other thread counts and other floating-point sums
+    assert dict(os.environ) == environ
     summary = json.loads((root / "batch_summary.json").read_text())
     rows = {r["name"]: r for r in summary["scans"]}
     assert [rows[n]["status"] for n in "abc"] == ["done", "done", "failed"]
