@@ -8,6 +8,7 @@ volume:
   truncation: 0.08
   embed_dim: 8
   fusion: true
+  fusion_mode: residual     # the average updates the encoded prior; see spslam/config.py
 encoder:
   hidden: 64
   weights: shipped

@@ -93,6 +93,32 @@ def test_fusion_equation_two_frames():
     assert torch.allclose(emb[2], v2[1]) and w[2] == 0.75
 
 
+def test_residual_fusion_keeps_what_mapping_learned():
+    """mode='residual': the prior is the weighted average of the codes, and the embedding moves
+    by the prior's change, so an offset learned by mapping survives the fusion."""
+    vol = SparseVolume(VS, 8, dtype=torch.float64)
+    k = corner_keys([[0, 0, 0]])
+    v1, v2 = (torch.randn(1, 8, dtype=torch.float64) for _ in range(2))
+    one = torch.ones(1, dtype=torch.float64)
+    vol.fuse(k, v1, one, mode="residual")
+    learned = torch.full((1, 8), 0.5, dtype=torch.float64)
+    with torch.no_grad():
+        vol.embeddings += learned  # what mapping did
+    vol.fuse(k, v2, 3 * one, mode="residual")
+    prior = (v1 + 3 * v2) / 4
+    assert torch.allclose(vol.prior, prior)
+    assert torch.allclose(vol.embeddings.detach(), prior + learned)
+    # the paper's 'average' mode pulls the learned offset towards the new code instead
+    avg = SparseVolume(VS, 8, dtype=torch.float64)
+    avg.fuse(k, v1, one)
+    with torch.no_grad():
+        avg.embeddings += learned
+    avg.fuse(k, v2, 3 * one)
+    assert torch.allclose(avg.embeddings.detach(), ((v1 + learned) + 3 * v2) / 4)
+    with pytest.raises(ValueError):
+        vol.fuse(k, v1, one, mode="sideways")
+
+
 def test_fusion_off_only_inserts():
     vol = SparseVolume(VS, 8)
     k = corner_keys([[0, 0, 0]])
@@ -146,7 +172,7 @@ def test_inspection_helpers():
     lo, hi = vol.bounds()
     assert torch.allclose(lo, torch.tensor([1.0, 2.0, 3.0]) * VS)
     assert torch.allclose(hi, torch.tensor([2.0, 3.0, 4.0]) * VS)
-    assert vol.nbytes == 8 * (8 + 8 * 4 + 4 + 8 + 8)
+    assert vol.nbytes == 8 * (8 + 8 * 4 + 4 + 8 * 4 + 8 + 8)  # keys, emb, w, prior, index
     empty = SparseVolume(VS, 8)
     assert empty.bounds() is None and empty.num_voxels == 0
     assert empty.voxel_centres().shape == (0, 3)
@@ -159,7 +185,7 @@ def test_state_dict_round_trip_safe_load():
     torch.save(vol.state_dict(), buf)
     buf.seek(0)
     state = torch.load(buf, weights_only=True)
-    assert set(state) == {"keys", "embeddings", "weights"}
+    assert set(state) == {"keys", "embeddings", "weights", "prior"}
     fresh = SparseVolume(VS, 8)
     fresh.load_state_dict(state)
     assert torch.equal(fresh.keys, vol.keys) and torch.equal(fresh.weights, vol.weights)
