@@ -7,11 +7,12 @@ volume:
   voxel_size: 0.04
   truncation: 0.08
   embed_dim: 8
-  fusion: true
-  fusion_mode: residual     # the average updates the encoded prior; see spslam/config.py
+  fusion: false             # the paper fuses (true); off tracked better here, see spslam/config.py
+  fusion_mode: residual     # with fusion on: the average updates the encoded prior
 encoder:
   hidden: 64
   weights: shipped
+  pixel_stride: 2           # encode every 2nd pixel per axis (not in the paper; 3.5x cheaper)
 triplane:
   cell: 0.04
 decoder:

@@ -28,9 +28,14 @@ class VolumeConfig:
     """Truncation distance tr in metres; also the allocation band around observed surfaces."""
     embed_dim: int = 8
     """Dimension of the embedding stored at each voxel corner."""
-    fusion: bool = True
-    """Fuse new encoded voxels into the global volume by weighted averaging. False (ablation): only
-    insert corners not yet allocated."""
+    fusion: bool = False
+    """Fuse new encoded voxels into the global volume by weighted averaging (the paper: True).
+    False: only insert corners not yet allocated, so the encoded priors initialise the map and
+    mapping alone changes it afterwards. False is the default because it tracked better in every
+    case measured here (300-frame 640x480 clean generated scene, shipped encoder weights: ATE
+    0.53 cm fusion off against 4.8 cm with 'residual' fusion; fusing re-observed corners moves a
+    surface mapping has already fitted, and tracking then follows it). With ground-truth poses
+    fusion gives the better mesh (bench-priors); see the README."""
     fusion_mode: str = "residual"
     """What the weighted average updates. 'average' (the paper's equation on the embeddings):
     ``V_g = (V_g W_g + V_m W_m) / (W_g + W_m)``, which also pulls embeddings that mapping has
@@ -67,10 +72,11 @@ class EncoderConfig:
     """A corner's frame weight is min(n / full_weight_points, 1), with n the points pooled there."""
     normal_radius_px: int = 2
     """Pixel offset used to estimate normals from the depth image by finite differences."""
-    pixel_stride: int = 1
+    pixel_stride: int = 2
     """Encode every pixel_stride-th pixel per image axis (normals still use the full image).
-    1 encodes every pixel (measured: about 0.7 s per 640x480 frame on 2 CPU cores, 0.2 s at 2);
-    the corner weights min(n / full_weight_points, 1) see the reduced density."""
+    1 encodes every pixel (measured: about 0.7 s per 640x480 frame on 2 CPU cores, 0.2 s at 2,
+    the largest per-frame cost at 1); at 2 a 4 cm voxel face at 3 m still holds ~40 points. The
+    corner weights min(n / full_weight_points, 1) see the reduced density."""
 
 
 @dataclass(frozen=True)

@@ -98,7 +98,8 @@ def test_integrate_empty_frame_and_depth_zero(encoder):
 
 
 def test_integrate_pose7_equals_matrix_and_fusion(encoder):
-    a, b = SceneField(Config(seed=0)), SceneField(Config(seed=0))
+    fused = dataclasses.replace(Config(seed=0), volume=VolumeConfig(fusion=True))
+    a, b = SceneField(fused), SceneField(fused)
     a.integrate(plane_depth(), K, pose(), encoder)
     b.integrate(plane_depth(), K, matrix_to_pose7(pose()), encoder)
     assert torch.equal(a.volume.keys, b.volume.keys)

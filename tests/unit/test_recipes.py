@@ -23,8 +23,8 @@ def test_inheritance_and_dataset_values():
 
 
 def test_overrides_and_types():
-    cfg = load_recipe("base", ["tracking.iters=3", "volume.fusion=false", "loss.rgb=5"])
-    assert cfg.tracking.iters == 3 and cfg.volume.fusion is False and cfg.loss.rgb == 5.0
+    cfg = load_recipe("base", ["tracking.iters=3", "volume.fusion=true", "loss.rgb=5"])
+    assert cfg.tracking.iters == 3 and cfg.volume.fusion is True and cfg.loss.rgb == 5.0
     assert parse_overrides(["a.b.c=x"]) == {"a": {"b": {"c": "x"}}}
 
 

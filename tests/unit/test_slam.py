@@ -78,7 +78,7 @@ def test_keyframe_strategy(frames):
 def test_fusion_off_only_inserts(frames):
     seq, K = frames
     # ground-truth poses: the same corners are allocated, only their fusion differs
-    on = _run(seq, K, ["tracking.enabled=false"], n=3)
+    on = _run(seq, K, ["tracking.enabled=false", "volume.fusion=true"], n=3)
     off = _run(seq, K, ["tracking.enabled=false", "volume.fusion=false"], n=3)
     assert on.field.volume.num_corners == off.field.volume.num_corners
     assert not torch.equal(on.field.volume.weights, off.field.volume.weights)
