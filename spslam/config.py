@@ -308,6 +308,13 @@ class RefineConfig:
     """The learning rates fall linearly to this fraction of their value at the last iteration."""
     optimize_poses: bool = True
     """Optimise every frame's pose with the map. False refines the map only."""
+    anchor_first: bool = False
+    """Keep frame 0's pose fixed (True, as mapping does). False (default) lets it move with the
+    others: after the SLAM pass the map fixes the world frame, and frame 0 is the one frame the
+    map was not fitted to (it is never moved by mapping), so it ends up the trajectory's outlier
+    (1.5-1.7 cm after alignment on the 300-frame clean generated scene, against 0.6 cm RMSE), and
+    a mesh placed in the ground-truth world by the first pose inherits that error. Measured there:
+    F1 92.8 % anchored, 95.2 % free (same slam pass), ATE unchanged (0.63 cm)."""
     eval_pixels: int = 256
     """Stored pixels per frame (the first ones: a random sample) on which the loss before and
     after refinement is measured, with deterministic bin-midpoint samples."""

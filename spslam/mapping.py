@@ -39,8 +39,8 @@ class JointOptimisation:
     refinement keeps one for all its iterations and checkpoints it with :meth:`state_dict`).
 
     Every :meth:`iteration` draws ``pixels / F`` stored pixels of each of the F frames, so the
-    rays are stratified over the frames and none is left out. Frame 0's pose never moves: it
-    anchors the world frame.
+    rays are stratified over the frames and none is left out. Frame 0's pose never moves (it
+    anchors the world frame) unless ``anchor_first`` is False.
 
     Args:
         field: the scene field (optimised).
@@ -50,13 +50,16 @@ class JointOptimisation:
         pixels: rays per iteration; lrs: any object with ``lr_embed``, ``lr_plane``,
             ``lr_decoder`` and ``lr_pose`` (:class:`MappingConfig`, :class:`RefineConfig`).
         optimise_poses: False keeps the poses fixed and optimises the field only.
+        anchor_first: keep frame 0's pose fixed.
     """
 
     def __init__(self, field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor,
-                 cfg: Config, pixels: int, lrs, optimise_poses: bool = True):
+                 cfg: Config, pixels: int, lrs, optimise_poses: bool = True,
+                 anchor_first: bool = True):
         self.field, self.pixeldb, self.K, self.cfg = field, pixeldb, K, cfg
         self.frame_ids = frame_ids.to(torch.int64).cpu()
-        self.movable = self.frame_ids != 0
+        self.movable = self.frame_ids != 0 if anchor_first else torch.ones_like(self.frame_ids,
+                                                                               dtype=torch.bool)
         self.pose_param = None
         if optimise_poses and bool(self.movable.any()):
             self.pose_param = poses[self.frame_ids[self.movable]].detach().clone()

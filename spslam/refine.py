@@ -6,7 +6,7 @@ the mapping step's own code) over *all* frames of the pixel database: each itera
 ``refine.pixels / N`` stored pixels of every one of the N frames, so no frame is forgotten. One
 Adam optimiser lives through all iterations; its learning rates (``refine.lr_*``) fall linearly to
 ``refine.lr_final`` of their value at the last iteration, a function of the iteration index only.
-Frame 0's pose stays fixed: it anchors the world frame.
+Frame 0's pose moves too unless ``refine.anchor_first`` (the map anchors the world frame).
 
 The whole state (field, poses, optimiser, generator, iteration, losses) is a state dict of
 tensors and plain data: a run resumed from it continues the same numbers. ``frame_losses``
@@ -69,7 +69,8 @@ class Refinement:
             self.poses = state["poses"].to(poses)
         rc = cfg.refine
         self.joint = JointOptimisation(field, self.poses, ids, pixeldb, K.to(self.poses), cfg,
-                                       rc.pixels, rc, optimise_poses=rc.optimize_poses)
+                                       rc.pixels, rc, optimise_poses=rc.optimize_poses,
+                                       anchor_first=rc.anchor_first)
         if state is not None:
             self.joint.load_state_dict(state["joint"])
             self.gen.set_state(state["rng"])

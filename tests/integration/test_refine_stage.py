@@ -52,8 +52,9 @@ def test_refine_outputs_and_later_stages_use_them(slammed_ws, tmp_path, capsys):
     t_slam, p_slam = read_tum(ws / "slam" / "trajectory.txt")
     t_ref, p_ref = read_tum(ws / "refine" / "trajectory.txt")
     np.testing.assert_array_equal(t_ref, t_slam)
-    np.testing.assert_allclose(p_ref[0], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(p_slam[0], np.eye(4), atol=1e-9)
     assert not np.allclose(p_ref[1:], p_slam[1:], atol=1e-7)
+    assert not np.allclose(p_ref[0], p_slam[0], atol=1e-9)  # moves too (refine.anchor_first)
     losses = json.loads((ws / "refine" / "losses.json").read_text())
     assert len(losses["iteration_losses"]) == 6
     assert len(losses["per_frame"]["before"]) == len(losses["per_frame"]["after"]) == 6

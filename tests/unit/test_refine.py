@@ -65,7 +65,7 @@ def test_rays_are_stratified_over_every_frame(slammed):
 
 
 def test_refinement_lowers_the_loss_and_keeps_frame_zero(slammed):
-    cfg, K, slam = _setup(slammed, ["refine.iters=12"])
+    cfg, K, slam = _setup(slammed, ["refine.iters=12", "refine.anchor_first=true"])
     before = frame_losses(slam.field, slam.poses, slam.pixeldb, K, cfg, 64)
     ref = Refinement(slam.field, slam.poses, slam.pixeldb, K, cfg)
     losses = ref.run()
@@ -76,6 +76,15 @@ def test_refinement_lowers_the_loss_and_keeps_frame_zero(slammed):
     assert after.mean() < before.mean()
     assert torch.equal(poses[0], slam.poses[0])
     assert not torch.equal(poses[1:], slam.poses[1:])
+    assert torch.allclose(poses[:, 3:].norm(dim=1), torch.ones(6), atol=1e-6)
+
+
+def test_first_pose_moves_when_not_anchored(slammed):
+    cfg, K, slam = _setup(slammed, ["refine.iters=4", "refine.anchor_first=false"])
+    ref = Refinement(slam.field, slam.poses, slam.pixeldb, K, cfg)
+    ref.run()
+    poses = ref.refined_poses()
+    assert not torch.equal(poses[0], slam.poses[0])
     assert torch.allclose(poses[:, 3:].norm(dim=1), torch.ones(6), atol=1e-6)
 
 
