@@ -17,7 +17,8 @@ from tests.helpers import tiny_scene
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "tum-trajectories"
 EST, GT = DATA / "fr2_desk_ORB.txt", DATA / "fr2_desk_groundtruth.txt"
-FAST = {"mapping": {"iters_first": 4, "iters": 2}, "tracking": {"iters": 2, "pixels": 128},
+FAST = {"mapping": {"iters_first": 4, "iters": 2},
+        "tracking": {"iters": 2, "iters_no_velocity": 0, "pixels": 128},
         "pixeldb": {"per_frame": 500}}
 
 
