@@ -1,6 +1,7 @@
 """The mesh stage on a tiny generated, ingested and slammed scene."""
 
 import json
+import shutil
 import time
 
 import numpy as np
@@ -115,3 +116,30 @@ def test_mesh_f1_on_generated_scene(tmp_path):
           f"recall {r.recall_pct:.2f} %; accuracy {r.accuracy_cm:.2f} cm, completion "
           f"{r.completion_cm:.2f} cm); {res.stats}")
     assert r.f1_pct > 90.0
+
+
+def test_killed_mesh_leaves_no_done_record_and_reruns_identically(tmp_path, capsys):
+    from tests.helpers import kill_cli_when, run_cli
+
+    _, ws_a, cfg, _ = _slammed(tmp_path)
+    ws = Workspace(tmp_path / "ws_b")
+    shutil.copytree(ws_a.root, ws.root)
+    code, _, err = run_cli(capsys, "mesh", ws_a.root)
+    assert code == 0, err
+    done = {n: (ws_a.root / "mesh" / n).read_bytes() for n in ("mesh_raw.ply", "mesh.ply")}
+
+    def half_written():  # the raw mesh is in the temp folder, the culled one is not yet
+        return any((t / "mesh_raw.ply").exists() and not (t / "mesh.ply").exists()
+                   for t in ws.root.glob(".tmp-mesh-*"))
+
+    assert kill_cli_when(["mesh", ws.root], half_written, timeout=120), \
+        "mesh finished before it could be killed"
+    rec = json.loads((ws.root / "manifest.json").read_text())["stages"]["mesh"]
+    assert rec["status"] == "running" and not (ws.root / "mesh").exists()
+    code, _, err = run_cli(capsys, "mesh", ws.root)
+    assert code == 0, err
+    assert json.loads((ws.root / "manifest.json").read_text())["stages"]["mesh"]["status"] == \
+        "done"
+    assert not any(ws.root.glob(".tmp-mesh-*"))
+    for name, data in done.items():
+        assert (ws.root / "mesh" / name).read_bytes() == data, name
