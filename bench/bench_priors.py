@@ -4,7 +4,7 @@ On a generated noisy scene (60 frames at 320x240 by default), map with the groun
 (``tracking.enabled=false``) under three settings:
 
 - ``encoder``: the shipped pretrained point encoder initialises and fuses the embeddings (the
-  paper);
+  paper; ``volume.fusion=true``, which the recipes leave off);
 - ``random``: the same volume (same corners) with seeded N(0, 0.01) embeddings
   (``encoder.init=normal``);
 - ``fusion-off``: the encoder, but already allocated corners (dilation-band corners included) are
@@ -46,7 +46,8 @@ from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
 from spslam.slam import SpSlam
 
 HERE = Path(__file__).resolve().parent
-SETTINGS = {"encoder": [], "random": ["encoder.init=normal"], "fusion-off": ["volume.fusion=false"]}
+SETTINGS = {"encoder": ["volume.fusion=true"], "random": ["encoder.init=normal"],
+            "fusion-off": ["volume.fusion=false"]}
 FIRST_STATE = {"encoder": "encoder", "random": "random", "fusion-off": "encoder"}
 """Which first-frame state each setting starts from (fusion acts from the second frame on)."""
 
