@@ -58,8 +58,7 @@ class JointOptimisation:
                  anchor_first: bool = True):
         self.field, self.pixeldb, self.K, self.cfg = field, pixeldb, K, cfg
         self.frame_ids = frame_ids.to(torch.int64).cpu()
-        self.movable = self.frame_ids != 0 if anchor_first else torch.ones_like(self.frame_ids,
-                                                                               dtype=torch.bool)
+        self.movable = (self.frame_ids != 0) | (not anchor_first)
         self.pose_param = None
         if optimise_poses and bool(self.movable.any()):
             self.pose_param = poses[self.frame_ids[self.movable]].detach().clone()
