@@ -20,9 +20,10 @@ import torch
 from torch import Tensor, nn
 
 from .config import Config, MappingConfig
-from .encoder import PointEncoder, corner_pairs, encode_frame, frame_points, seeded_init_
+from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .triplane import Triplane
-from .volume import SparseVolume, dilate_keys, unpack_keys
+from .volume import (CORNER_OFFSETS, SparseVolume, dilate_keys, pack_coords, point_voxels,
+                     unpack_keys)
 
 __all__ = ["SceneField", "IntegrateStats", "mlp"]
 
@@ -40,9 +41,10 @@ def mlp(n_in: int, hidden: int, layers: int, n_out: int) -> nn.Sequential:
 class IntegrateStats:
     """What one :meth:`SceneField.integrate` call changed."""
     points: int
-    """Points encoded."""
+    """The frame's points (finite, with a normal). With fusion off only those in voxels with a
+    missing corner are encoded: the codes of allocated corners would be discarded."""
     corners_encoded: int
-    """Distinct corners the frame's points reached (fused or inserted)."""
+    """Distinct corners the frame's points reached."""
     corners_new: int
     """Corners appended to the volume (encoded plus dilation); volume rows before stay put."""
     plane_remap: Tensor | None
@@ -121,24 +123,43 @@ class SceneField(nn.Module):
         v, e = cfg.volume, cfg.encoder
         p_w, n_w = frame_points(depth.to(dev), K, T, v.min_depth, v.max_depth,
                                 e.normal_radius_px, e.pixel_stride)
-        if e.init == "normal":
-            keys = corner_pairs(p_w, n_w, v.voxel_size)[0]
-            n_new = 0
-        else:
+        vol = self.volume
+        base, _, finite = point_voxels(p_w, v.voxel_size)
+        finite &= torch.isfinite(n_w).all(-1)
+        p_w, n_w, base = p_w[finite], n_w[finite], base[finite]
+        if p_w.shape[0] == 0:
+            return IntegrateStats(0, 0, 0, None)
+        # The frame's voxels and their corners, and which corners were never encoded (missing or
+        # weight 0). Corners encoded before had their band allocated then: only fresh corners
+        # need dilating (the result is the same as dilating all of them).
+        vox, vinv = torch.unique(pack_coords(base), return_inverse=True)
+        corners = pack_coords(unpack_keys(vox)[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
+        rows, found = vol.lookup(corners)
+        fresh = ~found | (vol.weights[rows] == 0) if vol.num_corners else ~found
+        n_new, n_enc = 0, int(torch.unique(corners).numel())
+        if e.init != "normal":
+            if not v.fusion:
+                # insert-only: the codes of allocated corners are discarded, so only the points
+                # of voxels with a missing corner are encoded (every point pooled into a missing
+                # corner lies in such a voxel, so the new corners' codes are unchanged)
+                sel = (~found).any(dim=1)[vinv]
+                p_w, n_w = p_w[sel], n_w[sel]
             keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,
                                                 e.full_weight_points)
-            n_new = self.volume.fuse(keys, codes, weights, fusion=v.fusion, mode=v.fusion_mode)
+            n_new = vol.fuse(keys, codes, weights, fusion=v.fusion, mode=v.fusion_mode)
+        band = dilate_keys(corners[fresh], v.band_voxels)
+        std = e.init_std if e.init == "normal" else 0.0
+        n_new += vol.allocate(band, std, generator)
+        # the planes cover the band of every corner the frame reached (a cube of band_voxels
+        # around each): the box of the frame's voxels, widened by the band
+        ijk = unpack_keys(vox)
+        bmin = (ijk.min(0).values - v.band_voxels).to(torch.float64) * v.voxel_size
+        bmax = (ijk.max(0).values + 1 + v.band_voxels).to(torch.float64) * v.voxel_size
         remap = None
-        if keys.numel():
-            band = dilate_keys(keys, v.band_voxels)
-            std = e.init_std if e.init == "normal" else 0.0
-            n_new += self.volume.allocate(band, std, generator)
-            ijk = unpack_keys(band).to(torch.float64) * v.voxel_size
-            bmin, bmax = ijk.min(0).values, ijk.max(0).values
-            if not self.triplane.covers(bmin, bmax):
-                m = cfg.triplane.grow_margin
-                remap = self.triplane.ensure_covers(bmin - m, bmax + m)
-        return IntegrateStats(int(p_w.shape[0]), int(keys.numel()), n_new, remap)
+        if not self.triplane.covers(bmin, bmax):
+            m = cfg.triplane.grow_margin
+            remap = self.triplane.ensure_covers(bmin - m, bmax + m)
+        return IntegrateStats(int(finite.sum()), n_enc, n_new, remap)
 
     def param_groups(self, cfg: MappingConfig | None = None) -> list[dict]:
         """Optimiser parameter groups: embeddings, planes, decoders, with the mapping learning

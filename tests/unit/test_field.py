@@ -175,3 +175,43 @@ def test_seeded_and_state_dict_round_trip(field):
     w0 = SceneField(Config(seed=0)).color_decoder[0].weight
     assert torch.equal(w0, SceneField(Config(seed=0)).color_decoder[0].weight)
     assert not torch.equal(w0, SceneField(Config(seed=1)).color_decoder[0].weight)
+
+
+def _reference_integrate(f: SceneField, depth, T, encoder, cfg: Config) -> None:
+    """integrate() spelled out naively: encode every point, fuse, dilate every corner reached."""
+    from spslam.encoder import encode_frame, frame_points
+    from spslam.volume import dilate_keys, unpack_keys
+
+    v, e = cfg.volume, cfg.encoder
+    p, n = frame_points(depth, K, T, v.min_depth, v.max_depth, e.normal_radius_px, e.pixel_stride)
+    keys, codes, weights = encode_frame(p, n, v.voxel_size, encoder, e.full_weight_points)
+    f.volume.fuse(keys, codes, weights, fusion=v.fusion, mode=v.fusion_mode)
+    band = dilate_keys(keys, v.band_voxels)
+    f.volume.allocate(band)
+    ijk = unpack_keys(band).to(torch.float64) * v.voxel_size
+    m = cfg.triplane.grow_margin
+    bmin, bmax = ijk.min(0).values, ijk.max(0).values
+    if not f.triplane.covers(bmin, bmax):
+        f.triplane.ensure_covers(bmin - m, bmax + m)
+
+
+@pytest.mark.parametrize("fusion", [False, True])
+def test_integrate_equals_encoding_every_point(encoder, fusion):
+    """integrate() encodes (with fusion off) only the points of voxels with a missing corner and
+    dilates only corners never encoded before: the volume and planes equal the naive result's."""
+    cfg = dataclasses.replace(Config(seed=0), volume=VolumeConfig(fusion=fusion),
+                              encoder=EncoderConfig(pixel_stride=1))
+    fast, ref = SceneField(cfg), SceneField(cfg)
+    moved = pose()
+    frames = [(plane_depth(), pose())]
+    moved[:3, 3] += torch.tensor([0.2, 0.1, -0.02])  # overlapping views, past the first band
+    frames += [(plane_depth(1.04), moved), (plane_depth(0.97), pose())]
+    for depth, T in frames:
+        stats = fast.integrate(depth, K, T, encoder, cfg)
+        _reference_integrate(ref, depth, T, encoder, cfg)
+        for name in ("keys", "weights", "prior"):
+            assert torch.equal(getattr(fast.volume, name), getattr(ref.volume, name)), name
+        assert torch.allclose(fast.volume.embeddings, ref.volume.embeddings, atol=1e-6)
+        assert torch.equal(fast.triplane.origin, ref.triplane.origin)
+        assert torch.equal(fast.triplane.size, ref.triplane.size)
+    assert stats.corners_encoded > 0 and stats.points > 0
