@@ -287,10 +287,13 @@ class MeshConfig:
 
 @dataclass(frozen=True)
 class RefineConfig:
-    iters: int = 200
+    iters: int = 1000
     """K: joint iterations over all frames after the SLAM pass (0 passes the slam outputs
-    through unchanged). On the 40-frame 160x120 generated scene, ATE fell from 0.517 to 0.495 cm
-    at 200 (0.501 at 100); an iteration costs about one mapping iteration of as many rays."""
+    through unchanged); an iteration costs about one mapping iteration of as many rays. On one
+    300-frame 640x480 clean generated scene's SLAM pass (ATE 0.600 cm): 200 iterations 0.582,
+    600 0.497, 1000 0.470-0.477 cm (lr_pose 0.001-0.0005; 110-130 s, a third of the SLAM pass).
+    Mostly the frame-to-frame jitter goes (RPE over 5 frames 0.36 -> 0.12 cm); the slow drift
+    along the path falls less (0.52 -> 0.46 cm)."""
     pixels: int = 2048
     """Rays per iteration, stratified over every frame of the pixel database (pixels / N each,
     at least one)."""
@@ -300,10 +303,10 @@ class RefineConfig:
     """Learning rate of the tri-planes (mapping's)."""
     lr_decoder: float = 0.001
     """Learning rate of both decoders (mapping's)."""
-    lr_pose: float = 0.0001
-    """Learning rate of the poses (frame 0 stays fixed: it anchors the world frame). A tenth of
-    mapping's: with every frame moving at once, 0.0005 and 0.001 raised the ATE on the
-    generated scene, 0.0001 lowered it most."""
+    lr_pose: float = 0.0005
+    """Learning rate of the poses. Half mapping's. On the 300-frame scene (1000 iterations)
+    0.0005 and 0.001 gave 0.477 and 0.470 cm, 0.0003 0.512 at 600 iterations and 0.0001 0.582 at
+    200; on a 40-frame 160x120 scene with 200 iterations 0.0001 had been best."""
     lr_final: float = 0.1
     """The learning rates fall linearly to this fraction of their value at the last iteration."""
     optimize_poses: bool = True
