@@ -33,6 +33,7 @@ tracking:
   iters: 6
   lr_rot: 0.001
   lr_trans: 0.002
+  resample: false          # one pixel batch per frame (the paper redraws each iteration)
 pixeldb:
   per_frame: 15000
 mapping:

@@ -144,9 +144,12 @@ class TrackingConfig:
     """Adam learning rate of the translation."""
     const_velocity: bool = True
     """Start each frame from a constant-velocity prediction."""
-    resample: bool = True
-    """Draw new pixels every iteration (the paper). False draws one batch per frame, so the
-    losses compared to keep the best pose are of the same pixels."""
+    resample: bool = False
+    """False (default) draws one batch of pixels per frame, so the losses compared to keep the
+    best pose are of the same pixels; True draws new pixels every iteration (the paper). Measured
+    with the whole chain on the 300-frame 640x480 generated scenes: clean ATE 0.529 -> 0.490 cm,
+    noisy 0.720 -> 0.379 cm, F1 99.0 -> 99.1 / 99.2 %; the tracker alone, from a ground-truth
+    constant-velocity start on a ground-truth map, ends 0.28 cm off resampling, 0.20 without."""
 
 
 @dataclass(frozen=True)

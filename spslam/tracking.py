@@ -1,9 +1,10 @@
 """Per-frame camera tracking: optimise one pose against the frozen scene field.
 
 The pose is a 7-vector (tx, ty, tz, qx, qy, qz, qw) (see :mod:`spslam.geometry`), optimised with
-Adam, separate learning rates for the quaternion and the translation. Each iteration draws ``Mt``
-random pixels with valid depth. The pose of minimum loss over the iterations is kept (the loss at
-iteration i is that of the pose before step i, so the initial pose is a candidate too). Only the
+Adam, separate learning rates for the quaternion and the translation, on ``Mt`` random pixels
+with valid depth: one batch per frame by default, a new batch every iteration with
+``tracking.resample`` (the paper). The pose of minimum loss over the iterations is kept (the loss
+at iteration i is that of the pose before step i, so the initial pose is a candidate too). Only the
 pose receives gradients: the map is frozen.
 """
 
