@@ -133,7 +133,8 @@ class SceneField(nn.Module):
         # weight 0). Corners encoded before had their band allocated then: only fresh corners
         # need dilating (the result is the same as dilating all of them).
         vox, vinv = torch.unique(pack_coords(base), return_inverse=True)
-        corners = pack_coords(unpack_keys(vox)[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
+        ijk = unpack_keys(vox)
+        corners = pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
         rows, found = vol.lookup(corners)
         fresh = ~found | (vol.weights[rows] == 0) if vol.num_corners else ~found
         n_new, n_enc = 0, int(torch.unique(corners).numel())
@@ -152,7 +153,6 @@ class SceneField(nn.Module):
         n_new += vol.allocate(band, std, generator)
         # the planes cover the band of every corner the frame reached (a cube of band_voxels
         # around each): the box of the frame's voxels, widened by the band
-        ijk = unpack_keys(vox)
         bmin = (ijk.min(0).values - v.band_voxels).to(torch.float64) * v.voxel_size
         bmax = (ijk.max(0).values + 1 + v.band_voxels).to(torch.float64) * v.voxel_size
         remap = None
