@@ -11,6 +11,7 @@ Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by 
     python bench/bench_pipeline.py             # 300-frame 640x480 clean and noisy + 7-Scenes
     python bench/bench_pipeline.py --quick     # 60 frames at 320x240, minutes
     python bench/bench_pipeline.py --case clean --set tracking.iters=4
+    python bench/bench_pipeline.py --case clean --seeds 0,1,2   # mean +- std over seeds
 """
 
 from __future__ import annotations
@@ -29,9 +30,13 @@ from benchlib import bench_main, source  # noqa: E402
 
 from pipeline.recipes import load_recipe  # noqa: E402
 from pipeline.runner import run_chain  # noqa: E402
+from pipeline.trajectory import read_tum  # noqa: E402
 from pipeline.workspace import Workspace  # noqa: E402
+from spslam.metrics import ate  # noqa: E402
 
-COLUMNS = [("case", "case"), ("frames", "frames"), ("ATE cm", "ate_rmse_cm"), ("F1 %", "f1"),
+COLUMNS = [("case", "case"), ("seed", "seed"), ("frames", "frames"), ("ATE cm", "ate_rmse_cm"),
+           ("ATE sd", "ate_rmse_cm_std"), ("slam ATE cm", "slam_ate_rmse_cm"),
+           ("slam ATE sd", "slam_ate_rmse_cm_std"), ("F1 %", "f1"), ("F1 sd", "f1_std"),
            ("acc %", "accuracy"), ("comp %", "completion"), ("acc cm", "accuracy_cm"),
            ("comp cm", "completion_cm"), ("fps", "average_fps"), ("track fps", "tracking_fps"),
            ("track ms/it", "track_ms_per_iter"), ("map ms/it", "map_ms_per_iter"),
@@ -46,6 +51,18 @@ def _recon(rec: dict | None) -> dict:
              "completion": "completion_ratio_pct", "accuracy_cm": "accuracy_cm",
              "completion_cm": "completion_cm"}
     return {k: None if rec.get(v) is None else round(rec[v], 2) for k, v in names.items()}
+
+
+def _slam_ate_cm(ws: Workspace, cfg) -> float | None:
+    """ATE of the slam stage's own trajectory (before refine), with eval's options and the ground
+    truth eval wrote; None without one."""
+    gt = ws.artifact("eval", "gt_trajectory")
+    if not gt.is_file():
+        return None
+    t, P = read_tum(ws.artifact("slam", "trajectory"))
+    tg, G = read_tum(gt)
+    res = ate(t, P, tg, G, max_diff=cfg.eval.max_time_diff, align=cfg.eval.align)
+    return round(100 * res.rmse, 3)
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
@@ -64,6 +81,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
     run = m["run"]
     row = {"case": name, "recipe": case["recipe"], "overrides": sets, "frames": run["frames"],
            "ate_rmse_cm": round(100 * m["ate"]["rmse"], 3) if m.get("ate") else None,
+           "slam_ate_rmse_cm": _slam_ate_cm(ws, cfg) if m.get("ate") else None,
            **_recon(m.get("reconstruction")),
            **{k: run.get(k) for k in ("average_fps", "tracking_fps", "track_ms_per_iter",
                                       "map_ms_per_iter", "peak_rss_mb", "peak_gpu_mb",

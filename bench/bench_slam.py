@@ -62,8 +62,8 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
 
 
 def _table(rows: list[dict]) -> str:
-    cols = ["case", "frames", "ate_rmse_cm", "fps", "track_ms_per_iter", "map_ms_per_iter",
-            "voxels", "model_mb", "peak_rss_mb"]
+    cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "fps",
+            "track_ms_per_iter", "map_ms_per_iter", "voxels", "model_mb", "peak_rss_mb"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join(str(r.get(c, r.get("skipped", ""))) for c in cols) + " |")

@@ -40,6 +40,35 @@ def source(name: str, case: dict, cache: Path) -> Path | None:
     return path
 
 
+def _seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated integers, got '{text}'")
+    if not seeds:
+        raise argparse.ArgumentTypeError("--seeds is empty")
+    return seeds
+
+
+def summarise(name: str, runs: list[dict]) -> dict:
+    """Mean and sample standard deviation over the seeds of every numeric field of the runs
+    (``<key>`` the mean, ``<key>_std`` the spread); skipped runs are left out."""
+    done = [r for r in runs if "skipped" not in r]
+    out: dict = {"case": f"{name} (mean of {len(done)})", "seeds": [r.get("seed") for r in done]}
+    if not done:
+        return {**out, "skipped": "no run"}
+    for key, value in done[0].items():
+        if key == "seed" or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        vals = [r[key] for r in done if isinstance(r.get(key), (int, float))]
+        if len(vals) != len(done):
+            continue
+        mean = sum(vals) / len(vals)
+        var = sum((v - mean) ** 2 for v in vals) / (len(vals) - 1) if len(vals) > 1 else 0.0
+        out[key], out[f"{key}_std"] = round(mean, 3), round(var ** 0.5, 3)
+    return out
+
+
 def bench_main(doc: str, benchmark: str, prefix: str,
                run_case: Callable[[str, dict, list, Path, Path], dict],
                table: Callable[[list[dict]], str]) -> int:
@@ -51,19 +80,35 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     ap.add_argument("--set", dest="sets", action="append", default=[], help="config override")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--keep", action="store_true", help="keep the workspaces in bench/work")
+    ap.add_argument("--seeds", type=_seed_list, default=None,
+                    help="comma-separated seeds: every case runs once per seed (`--set seed=S`) "
+                         "and a mean +- std row follows; a single run's ATE varies by about "
+                         "0.1 cm between seeds on the 300-frame scenes")
     args = ap.parse_args()
     all_cases = cases(args.quick)
     names = args.case or list(all_cases)
     work = HERE / "work" / benchmark
     rows = []
     for name in names:
-        rows.append(run_case(name, all_cases[name], args.sets, HERE / "cache", work))
-        print(json.dumps(rows[-1]), flush=True)
+        runs = []
+        for seed in args.seeds or [None]:
+            sets = args.sets if seed is None else [*args.sets, f"seed={seed}"]
+            into = work if seed is None else work / f"seed{seed}"  # --keep keeps every seed's
+            row = run_case(name, all_cases[name], sets, HERE / "cache", into)
+            if seed is not None:
+                row["seed"] = seed
+            runs.append(row)
+            print(json.dumps(row), flush=True)
+        rows += runs
+        if len(runs) > 1:
+            rows.append(summarise(name, runs))
+            print(json.dumps(rows[-1]), flush=True)
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     stamp = time.strftime("%Y-%m-%d")
     tag = "-quick" if args.quick else ""
     tag += "".join(f"-{n}" for n in names) if args.case else ""
+    tag += f"-seeds{'_'.join(map(str, args.seeds))}" if args.seeds else ""
     args.out.mkdir(parents=True, exist_ok=True)
     base = args.out / f"{prefix}{stamp}-{platform.node()}{tag}"
     report = {"benchmark": benchmark, "date": stamp, "host": platform.node(),
