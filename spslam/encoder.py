@@ -101,13 +101,10 @@ def frame_points(depth: Tensor, K: Tensor, T: Tensor, min_depth: float, max_dept
     dev = depth.device
     depth = depth.to(torch.float32)
     pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth)
-    nrm = normals_from_depth(pts, normal_radius_px, valid)
-    keep = valid & (nrm.abs().sum(-1) > 0)
     s = max(int(pixel_stride), 1)
-    if s > 1:
-        sub = torch.zeros_like(keep)
-        sub[::s, ::s] = True
-        keep &= sub
+    nrm = normals_from_depth(pts, normal_radius_px, valid, stride=s)
+    pts, valid = pts[::s, ::s], valid[::s, ::s]
+    keep = valid & (nrm.abs().sum(-1) > 0)
     R, t = pose_to_rt(T.to(dev, torch.float32))
     return pts[keep] @ R.transpose(0, 1) + t, nrm[keep] @ R.transpose(0, 1)
 

@@ -129,14 +129,14 @@ class SceneField(nn.Module):
         p_w, n_w, base = p_w[finite], n_w[finite], base[finite]
         if p_w.shape[0] == 0:
             return IntegrateStats(0, 0, 0, None)
-        # The frame's voxels and their corners, and which corners were never encoded (missing or
-        # weight 0). Corners encoded before had their band allocated then: only fresh corners
-        # need dilating (the result is the same as dilating all of them).
+        # The frame's voxels and their corners, and which corners have no band yet (missing, or
+        # allocated only as another corner's band). Only those need dilating: the result is the
+        # same as dilating all of them.
         vox, vinv = torch.unique(pack_coords(base), return_inverse=True)
         ijk = unpack_keys(vox)
         corners = pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
         rows, found = vol.lookup(corners)
-        fresh = ~found | (vol.weights[rows] == 0) if vol.num_corners else ~found
+        fresh = ~found | ~vol.banded[rows] if vol.num_corners else ~found
         n_new, n_enc = 0, int(torch.unique(corners).numel())
         if e.init != "normal":
             if not v.fusion:
@@ -151,6 +151,7 @@ class SceneField(nn.Module):
         band = dilate_keys(corners[fresh], v.band_voxels)
         std = e.init_std if e.init == "normal" else 0.0
         n_new += vol.allocate(band, std, generator)
+        vol.banded[vol.lookup(corners[fresh])[0]] = True
         # the planes cover the band of every corner the frame reached (a cube of band_voxels
         # around each): the box of the frame's voxels, widened by the band
         bmin = (ijk.min(0).values - v.band_voxels).to(torch.float64) * v.voxel_size

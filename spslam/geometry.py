@@ -215,7 +215,7 @@ def pixel_rays(uv: Tensor, K: Tensor, pose: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def normals_from_depth(points: Tensor, radius: int = 1, valid: Tensor | None = None,
-                       camera_center: Tensor | None = None) -> Tensor:
+                       camera_center: Tensor | None = None, stride: int = 1) -> Tensor:
     """Unit normals of a point image by central finite differences, oriented towards the camera.
 
     ``n = (P[v, u+r] - P[v, u-r]) x (P[v+r, u] - P[v-r, u])``, normalised and flipped so that
@@ -229,23 +229,51 @@ def normals_from_depth(points: Tensor, radius: int = 1, valid: Tensor | None = N
         radius: pixel offset of the finite differences (>= 1).
         valid: (H, W) bool; default: finite points with z > 0 (camera-frame images).
         camera_center: (3,) camera centre in the frame of ``points``; default the origin.
+        stride: compute the normals of every ``stride``-th pixel per axis only (the differences
+            still use the full-resolution neighbours): the result is ``[::stride, ::stride]`` of
+            the stride-1 result, bit for bit, at a fraction of the cost.
     Returns:
-        (H, W, 3) unit normals, zeros where invalid.
+        (ceil(H / stride), ceil(W / stride), 3) unit normals, zeros where invalid.
     """
     if not isinstance(points, Tensor) or points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (H, W, 3), "
                          f"got {getattr(points, 'shape', points)}")
     if radius < 1:
         raise ValueError(f"radius must be >= 1, got {radius}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
     H, W, _ = points.shape
     if valid is None:
         valid = torch.isfinite(points).all(-1) & (points[..., 2] > 0)
     elif valid.shape != (H, W):
         raise ValueError(f"valid must have shape {(H, W)}, got {tuple(valid.shape)}")
-    out = torch.zeros_like(points)
-    r = radius
-    if H <= 2 * r or W <= 2 * r:
+    r, s = radius, stride
+    out = points.new_zeros((H + s - 1) // s, (W + s - 1) // s, 3)
+    # the interior pixels of the strided grid: rows v0, v0 + s, ... < H - r (likewise columns)
+    v0, u0 = -(-r // s) * s, -(-r // s) * s
+    if v0 >= H - r or u0 >= W - r:
         return out
+    rows, cols = slice(v0, H - r, s), slice(u0, W - r, s)
+
+    def at(img: Tensor, dv: int, du: int) -> Tensor:
+        return img[v0 + dv:H - r + dv:s, u0 + du:W - r + du:s]
+
+    c = points[rows, cols]
+    dx = at(points, 0, r) - at(points, 0, -r)
+    dy = at(points, r, 0) - at(points, -r, 0)
+    n = torch.linalg.cross(dx, dy, dim=-1)
+    norm = n.norm(dim=-1, keepdim=True)
+    ok = (valid[rows, cols] & at(valid, 0, r) & at(valid, 0, -r) & at(valid, r, 0)
+          & at(valid, -r, 0) & (norm[..., 0] > 1e-12))
+    n = n / norm.clamp_min(1e-12)
+    centre = torch.zeros(3, dtype=points.dtype, device=points.device) if camera_center is None \
+        else camera_center.to(points)
+    flip = ((centre - c) * n).sum(-1, keepdim=True) < 0
+    n = torch.where(flip, -n, n)
+    i0, j0 = v0 // s, u0 // s
+    out[i0:i0 + n.shape[0], j0:j0 + n.shape[1]] = torch.where(ok[..., None], n,
+                                                             torch.zeros_like(n))
+    return out
     c = points[r:H - r, r:W - r]
     dx = points[r:H - r, 2 * r:] - points[r:H - r, :W - 2 * r]
     dy = points[2 * r:, r:W - r] - points[:H - 2 * r, r:W - r]

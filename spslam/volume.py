@@ -114,11 +114,14 @@ class SparseVolume(nn.Module):
         self.register_buffer("weights", torch.zeros(0, dtype=dtype, device=device))
         self.embeddings = nn.Parameter(torch.zeros(0, embed_dim, dtype=dtype, device=device))
         self.register_buffer("prior", torch.zeros(0, embed_dim, dtype=dtype, device=device))
+        # rows whose band (allocate(dilate_keys(...))) is known to be allocated: a frame's corners
+        # need dilating only when they are not (see SceneField.integrate); derived, not saved
+        self.register_buffer("banded", torch.zeros(0, dtype=torch.bool, device=device),
+                             persistent=False)
         self.register_buffer("_sorted_keys", self.keys.clone(), persistent=False)
         self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
         self._vox: tuple[Tensor, Tensor] | None = None  # voxel table, see _voxel_table
-        self._voxel_count = 0  # complete voxels among those touched before self._pending
-        self._pending: list[Tensor] = []  # keys appended since the count was last updated
+        self._pending: list[Tensor] = []  # keys appended since the voxel table was last updated
 
     # ----------------------------------------------------------------- lookup
     @property
@@ -141,9 +144,9 @@ class SparseVolume(nn.Module):
         return super()._apply(fn, recurse)
 
     def _reindex(self) -> None:
+        # rows are append-only, so the voxel table stays valid: _voxel_table extends it
         self._sorted_keys, order = torch.sort(self.keys)
         self._sorted_rows = order
-        self._vox = None
 
     # ----------------------------------------------------------------- growth
     def _append(self, keys: Tensor, codes: Tensor, weights: Tensor) -> None:
@@ -153,6 +156,7 @@ class SparseVolume(nn.Module):
         self.prior = torch.cat([self.prior, codes.to(self.prior)], dim=0)
         self.keys = torch.cat([self.keys, keys.long()])
         self.weights = torch.cat([self.weights, weights.to(self.weights)])
+        self.banded = torch.cat([self.banded, self.banded.new_zeros(keys.numel())])
         self._pending.append(keys.long())
         self._reindex()
 
@@ -258,19 +262,39 @@ class SparseVolume(nn.Module):
         return weighted_gather(self.embeddings, rows, w), idx, valid
 
     def _voxel_table(self) -> tuple[Tensor, Tensor]:
-        """Sorted keys (V,) of the complete voxels and the rows (V, 8) of their corners, built
-        once after each growth (a voxel's key is that of its lowest corner)."""
+        """Sorted keys (V,) of the complete voxels and the rows (V, 8) of their corners (a
+        voxel's key is that of its lowest corner).
+
+        Built in full once (and after a load or a device move), then extended after each growth:
+        rows never move and corners are never removed, so a complete voxel stays complete with
+        the same rows, and a voxel completed by a growth has one of the appended corners. Only the
+        voxels around those corners are checked and merged in; the table equals a full rebuild.
+        """
         if self._vox is None:
-            if self.num_corners == 0:
-                empty = torch.zeros(0, dtype=torch.int64, device=self.keys.device)
-                self._vox = (empty, empty.view(0, 8))
-            else:
-                base = unpack_keys(self._sorted_keys)
-                corners = pack_coords(base[:, None, :] + CORNER_OFFSETS.to(base.device))
-                rows, found = self.lookup(corners)
-                full = found.all(dim=1)
-                self._vox = (self._sorted_keys[full], rows[full])
+            self._pending = []
+            self._vox = self._complete_voxels(self._sorted_keys)
+        elif self._pending:
+            new = unpack_keys(torch.cat(self._pending))
+            self._pending = []
+            cand = torch.unique(pack_coords((new[:, None, :] - CORNER_OFFSETS.to(new.device))
+                                            .reshape(-1, 3)))
+            keys, rows = self._complete_voxels(cand)
+            if keys.numel():
+                keys = torch.cat([self._vox[0], keys])
+                keys, order = torch.sort(keys)
+                self._vox = (keys, torch.cat([self._vox[1], rows]).index_select(0, order))
         return self._vox
+
+    def _complete_voxels(self, keys: Tensor) -> tuple[Tensor, Tensor]:
+        """Those of the voxels with lowest-corner ``keys`` (sorted, unique) whose 8 corners are
+        allocated, and their corner rows (V, 8)."""
+        if self.num_corners == 0 or keys.numel() == 0:
+            empty = torch.zeros(0, dtype=torch.int64, device=self.keys.device)
+            return empty, empty.view(0, 8)
+        corners = pack_coords(unpack_keys(keys)[:, None, :] + CORNER_OFFSETS.to(keys.device))
+        rows, found = self.lookup(corners)
+        full = found.all(dim=1)
+        return keys[full], rows[full]
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """Same as :meth:`query`."""
@@ -287,18 +311,8 @@ class SparseVolume(nn.Module):
 
     @property
     def num_voxels(self) -> int:
-        """Complete voxels: those whose 8 corners are allocated (queries inside them are valid).
-
-        Kept up to date lazily: a voxel completed by a growth has one of the appended corners, so
-        only the voxels around corners appended since the last call are checked."""
-        if self._pending:
-            new = unpack_keys(torch.cat(self._pending).to(self.keys.device))
-            self._pending = []
-            offsets = CORNER_OFFSETS.to(new.device)
-            cand = torch.unique(pack_coords((new[:, None, :] - offsets).reshape(-1, 3)))
-            _, found = self.lookup(pack_coords(unpack_keys(cand)[:, None, :] + offsets))
-            self._voxel_count += int(found.all(dim=1).sum())
-        return self._voxel_count
+        """Complete voxels: those whose 8 corners are allocated (queries inside them are valid)."""
+        return int(self._voxel_table()[0].numel())
 
     def bounds(self) -> tuple[Tensor, Tensor] | None:
         """World bounding box (bmin (3,), bmax (3,)) of the allocated corners; None when empty."""
@@ -341,8 +355,9 @@ class SparseVolume(nn.Module):
                               f"embeddings {tuple(emb.shape)}")
             return
         self.prior = (emb if prior is None else prior).to(self.embeddings).detach().clone()
+        self.banded = self.weights > 0  # encoded corners had their band allocated then
         self._reindex()
-        self._voxel_count, self._pending = 0, [self.keys]
+        self._vox, self._pending = None, []
         for key in state_dict:
             if key.startswith(prefix) and key[len(prefix):] not in names + ("prior",):
                 unexpected_keys.append(key)

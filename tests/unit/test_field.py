@@ -198,7 +198,8 @@ def _reference_integrate(f: SceneField, depth, T, encoder, cfg: Config) -> None:
 @pytest.mark.parametrize("fusion", [False, True])
 def test_integrate_equals_encoding_every_point(encoder, fusion):
     """integrate() encodes (with fusion off) only the points of voxels with a missing corner and
-    dilates only corners never encoded before: the volume and planes equal the naive result's."""
+    dilates only corners whose band is not allocated yet: the volume and planes equal the naive
+    result's."""
     cfg = dataclasses.replace(Config(seed=0), volume=VolumeConfig(fusion=fusion),
                               encoder=EncoderConfig(pixel_stride=1))
     fast, ref = SceneField(cfg), SceneField(cfg)

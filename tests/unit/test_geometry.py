@@ -180,6 +180,21 @@ def test_normals_plane_known_values():
     assert torch.allclose(n, exp.expand_as(n), atol=1e-4)
 
 
+
+@pytest.mark.parametrize("stride,radius,shape", [(2, 2, (37, 50)), (3, 1, (30, 31)),
+                                                 (2, 3, (8, 9)), (4, 2, (5, 5))])
+def test_normals_strided_equal_full_resolution_subsampled(stride, radius, shape):
+    g = torch.Generator().manual_seed(stride * 10 + radius)
+    depth = 1.0 + torch.rand(shape, generator=g)
+    depth[torch.rand(shape, generator=g) < 0.1] = 0.0  # holes
+    pts, valid = depth_to_camera_points(depth, K)
+    full = normals_from_depth(pts, radius, valid)
+    strided = normals_from_depth(pts, radius, valid, stride=stride)
+    assert torch.equal(strided, full[::stride, ::stride])
+    assert (strided.abs().sum(-1) > 0).any() or min(shape) <= 2 * radius + 1
+    with pytest.raises(ValueError):
+        normals_from_depth(pts, radius, valid, stride=0)
+
 def test_normals_invalid_and_empty():
     depth = torch.full((10, 12), 1.5)
     depth[5, 6] = 0.0

@@ -199,14 +199,32 @@ def test_state_dict_round_trip_safe_load():
         SparseVolume(VS, 8).load_state_dict({"keys": state["keys"]})
 
 
-def test_num_voxels_incremental_matches_full_count():
+def _brute_force_voxels(vol):
+    """(key, rows) of every complete voxel, by checking the 8 corners of every corner's voxel."""
+    row_of = {int(k): r for r, k in enumerate(vol.keys.tolist())}
+    table = {}
+    for key in vol.keys.tolist():
+        ijk = unpack_keys(torch.tensor([key]))[0]
+        corners = pack_coords(ijk[None] + CORNER_OFFSETS).tolist()
+        if all(c in row_of for c in corners):
+            table[key] = [row_of[c] for c in corners]
+    return table
+
+
+def test_voxel_table_extended_after_growth_equals_full_rebuild():
     vol = SparseVolume(VS, 8)
     g = torch.Generator().manual_seed(0)
-    for step in range(4):
+    for step in range(5):
         ijk = torch.randint(-4, 4, (30, 3), generator=g)
         vol.allocate(dilate_keys(pack_coords(ijk), step % 2))
-        if step != 1:  # also when several growths happen between two calls
-            assert vol.num_voxels == vol.voxel_indices().shape[0]
+        if step != 1:  # also when several growths happen between two queries
+            keys, rows = vol._voxel_table()
+            want = _brute_force_voxels(vol)
+            assert keys.tolist() == sorted(want)
+            assert rows.tolist() == [want[k] for k in sorted(want)]
+            assert vol.num_voxels == len(want)
+    assert vol.num_voxels > 0
     fresh = SparseVolume(VS, 8)
     fresh.load_state_dict(vol.state_dict())
-    assert fresh.num_voxels == vol.num_voxels > 0
+    assert torch.equal(fresh._voxel_table()[0], vol._voxel_table()[0])
+    assert torch.equal(fresh._voxel_table()[1], vol._voxel_table()[1])
