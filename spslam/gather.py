@@ -18,20 +18,20 @@ class _WeightedGather(torch.autograd.Function):
         n, k = rows.shape
         flat = rows.reshape(-1)
         picked = table.index_select(0, flat).view(n, k, -1)
-        ctx.save_for_backward(table, rows, w)
+        # the rows picked are what the weights' gradient needs: keep them rather than gather twice
+        ctx.save_for_backward(picked if ctx.needs_input_grad[2] else None, rows, w)
+        ctx.table_shape = table.shape
         return torch.einsum("nkc,nk->nc", picked, w)
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        table, rows, w = ctx.saved_tensors
+        picked, rows, w = ctx.saved_tensors
         n, k = rows.shape
-        flat = rows.reshape(-1)
         g_table = g_w = None
         if ctx.needs_input_grad[0]:
             contrib = (grad[:, None, :] * w[..., None]).reshape(n * k, -1)
-            g_table = torch.zeros_like(table).index_add_(0, flat, contrib)
+            g_table = grad.new_zeros(ctx.table_shape).index_add_(0, rows.reshape(-1), contrib)
         if ctx.needs_input_grad[2]:
-            picked = table.index_select(0, flat).view(n, k, -1)
             g_w = torch.einsum("nkc,nc->nk", picked, grad)
         return g_table, None, g_w
 

@@ -11,8 +11,10 @@ Conventions:
   is row ``offset + i * size[b] + j``. :meth:`Triplane.plane` gives (size[a], size[b], C) views.
 - **Query.** ``f(p) = f_xy(p) + f_xz(p) + f_yz(p)``, each bilinear in its plane. A plane vertex
   outside the box contributes zero (as ``grid_sample``'s zero padding), so points far outside get
-  zeros and never raise. Implemented with ``F.grid_sample`` (bilinear, zero padding,
-  ``align_corners=True``) on each plane: differentiable w.r.t. the features and the point coordinates, deterministic on the CPU.
+  zeros and never raise. Implemented with ``grid_sample``'s kernels (bilinear, zero padding,
+  ``align_corners=True``) on each plane, in one autograd function (:class:`_PlaneSum`) that
+  writes the three planes' gradients into one buffer: differentiable w.r.t. the features and the
+  point coordinates, deterministic on the CPU.
 - **Growth** (:meth:`Triplane.ensure_covers`) replaces ``features`` by a larger parameter; new
   cells are N(0, init_std^2) from the tri-plane's own seeded CPU generator (its state is part of
   the state dict, so a resumed run grows identically). It returns ``old_to_new`` row indices, so an
@@ -22,13 +24,57 @@ Conventions:
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = ["PLANES", "Triplane"]
 
 PLANES = ((0, 1), (0, 2), (1, 2))
 """World axes (a, b) of the xy, xz and yz planes, in storage order."""
+
+
+class _PlaneSum(torch.autograd.Function):
+    """``f_xy + f_xz + f_yz`` sampled bilinearly (``grid_sample``: zero padding,
+    ``align_corners=True``) from the three planes stored as rows of one (R, C) tensor.
+
+    Autograd through slices of ``features`` would build a zero-filled (R, C) gradient per plane
+    and add the three; here each plane's gradient is written once into its own rows of one
+    buffer (the planes tile the rows). The values are those of the plain autograd graph.
+    """
+
+    @staticmethod
+    def forward(ctx, features: Tensor, layout: tuple, *grids: Tensor) -> Tensor:
+        out = None
+        for (r0, r1, h, w), grid in zip(layout, grids):
+            f = torch.grid_sampler_2d(_plane_view(features, r0, r1, h, w), grid, 0, 0, True)
+            out = f if out is None else out + f  # (1, C, N, 1)
+        ctx.save_for_backward(features, *grids)
+        ctx.layout = layout
+        return out[0, :, :, 0].transpose(0, 1)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        features, *grids = ctx.saved_tensors
+        need_feat = ctx.needs_input_grad[0]
+        g_out = grad.transpose(0, 1).contiguous()[None, :, :, None]  # (1, C, N, 1)
+        g_feat = features.new_empty(features.shape) if need_feat else None
+        g_grids = []
+        for k, ((r0, r1, h, w), grid) in enumerate(zip(ctx.layout, grids)):
+            need_grid = ctx.needs_input_grad[2 + k]
+            if not (need_feat or need_grid):
+                g_grids.append(None)
+                continue
+            plane = _plane_view(features, r0, r1, h, w)
+            g_plane, g_grid = torch.ops.aten.grid_sampler_2d_backward(
+                g_out, plane, grid, 0, 0, True, [need_feat, need_grid])
+            if need_feat:
+                g_feat[r0:r1].view(h, w, -1).copy_(g_plane[0].permute(1, 2, 0))
+            g_grids.append(g_grid if need_grid else None)
+        return (g_feat, None, *g_grids)
+
+
+def _plane_view(features: Tensor, r0: int, r1: int, h: int, w: int) -> Tensor:
+    """(1, C, h, w) view of the plane stored row-major in rows r0:r1 of features (R, C)."""
+    return features[r0:r1].view(1, h, w, features.shape[1]).permute(0, 3, 1, 2)
 
 
 class Triplane(nn.Module):
@@ -148,18 +194,14 @@ class Triplane(nn.Module):
         g = points.to(self.features) / self.cell - self.origin.to(self.features)
         finite = torch.isfinite(g).all(-1, keepdim=True)
         g = torch.where(finite, g, torch.full_like(g, -2.0))
-        out = None
+        grids, layout = [], []
         for k, (a, b) in enumerate(PLANES):
-            plane = self.features[off[k]:off[k + 1]].view(1, size[a], size[b], self.feat_dim)
-            plane = plane.permute(0, 3, 1, 2)  # (1, C, size[a], size[b])
             # align_corners=True: vertex i of an axis of n vertices sits at -1 + 2 i / (n - 1)
             x = g[:, b] * (2.0 / max(size[b] - 1, 1)) - 1.0
             y = g[:, a] * (2.0 / max(size[a] - 1, 1)) - 1.0
-            grid = torch.stack([x, y], dim=-1).view(1, n, 1, 2)
-            f = F.grid_sample(plane, grid, mode="bilinear", padding_mode="zeros",
-                              align_corners=True)  # (1, C, n, 1)
-            out = f if out is None else out + f
-        return out[0, :, :, 0].transpose(0, 1)
+            grids.append(torch.stack([x, y], dim=-1).view(1, n, 1, 2))
+            layout.append((off[k], off[k + 1], size[a], size[b]))
+        return _PlaneSum.apply(self.features, tuple(layout), *grids)
 
     def forward(self, points: Tensor) -> Tensor:
         """Same as :meth:`query`."""

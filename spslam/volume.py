@@ -255,7 +255,7 @@ class SparseVolume(nn.Module):
         pos = torch.searchsorted(vox_keys, keys).clamp_max(vox_keys.numel() - 1)
         valid = (vox_keys[pos] == keys) & finite
         idx = torch.nonzero(valid).squeeze(1)
-        rows = vox_rows[pos.index_select(0, idx)]  # (M, 8)
+        rows = vox_rows.index_select(0, pos.index_select(0, idx))  # (M, 8)
         off = CORNER_OFFSETS.to(base.device, frac.dtype)
         f = frac.index_select(0, idx)[:, None, :]
         w = (off * f + (1 - off) * (1 - f)).prod(dim=-1)  # (M, 8)

@@ -103,6 +103,47 @@ def test_gradcheck_features_and_points():
     assert gradcheck(lambda f, x: torch.func.functional_call(tp, {"features": f}, (x,)), (feats, p))
 
 
+
+def _autograd_reference(tp: Triplane, p: torch.Tensor) -> torch.Tensor:
+    """The query through plain autograd: F.grid_sample on slices of the features."""
+    import torch.nn.functional as F
+
+    size = [int(n) for n in tp.size]
+    g = p / tp.cell - tp.origin.to(p)
+    out, row = None, 0
+    for a, b in PLANES:
+        plane = tp.features[row:row + size[a] * size[b]].view(1, size[a], size[b], -1)
+        row += size[a] * size[b]
+        grid = torch.stack([g[:, b] * (2.0 / (size[b] - 1)) - 1.0,
+                            g[:, a] * (2.0 / (size[a] - 1)) - 1.0], -1).view(1, -1, 1, 2)
+        f = F.grid_sample(plane.permute(0, 3, 1, 2), grid, mode="bilinear",
+                          padding_mode="zeros", align_corners=True)
+        out = f if out is None else out + f
+    return out[0, :, :, 0].transpose(0, 1)
+
+
+@pytest.mark.parametrize("grad_features", [True, False])
+def test_query_and_gradients_equal_plain_autograd(grad_features):
+    tp = Triplane(CELL, 5, seed=3)
+    tp.ensure_covers(*box([-0.3, 0.1, 0.5], [0.4, 0.5, 1.1]))
+    tp.features.requires_grad_(grad_features)
+    g = torch.Generator().manual_seed(1)
+    p = (torch.rand(500, 3, generator=g) * torch.tensor([0.9, 0.6, 0.8])
+         + torch.tensor([-0.4, 0.0, 0.4])).requires_grad_(True)  # some outside the box
+    w = torch.randn(500, 5, generator=g)
+    results = []
+    for query in (tp.query, lambda x: _autograd_reference(tp, x)):
+        tp.features.grad, p.grad = None, None
+        out = query(p)
+        (out * w).sum().backward()
+        results.append((out.detach(), p.grad.clone(),
+                        None if tp.features.grad is None else tp.features.grad.clone()))
+    (out, gp, gf), (ref, gp_ref, gf_ref) = results
+    assert torch.equal(out, ref) and torch.equal(gp, gp_ref)
+    assert (gf is None) == (not grad_features) and (gf_ref is None) == (not grad_features)
+    if grad_features:
+        assert torch.equal(gf, gf_ref) and gf.abs().sum() > 0
+
 def test_state_dict_round_trip_and_rng_continuation():
     a = Triplane(CELL, 4, seed=5)
     a.ensure_covers(*box([0.0, 0.0, 0.0], [0.2, 0.2, 0.2]))
