@@ -6,8 +6,8 @@ Conventions:
   ``(i, j, k)`` spans ``[i, i + 1) * voxel_size`` per axis; its 8 corners are ``(i, j, k) +
   CORNER_OFFSETS`` and its centre is ``(i + 0.5, j + 0.5, k + 0.5) * voxel_size``.
 - **Keys.** A corner's key packs its coordinates into 63 bits, 21 bits per axis with an offset of
-  2**20 (:func:`pack_coords`): about +-42 km at 4 cm voxels, no scene bounds to configure. Sorting
-  keys sorts corners lexicographically by (i, j, k).
+  2**20 (:func:`spslam.keys.pack_coords`): about +-42 km at 4 cm voxels, no scene bounds to
+  configure. Sorting keys sorts corners lexicographically by (i, j, k).
 - **Rows are append-only.** Corner storage (``keys``, ``embeddings``, ``weights``) grows by
   appending; a row keeps its index forever. Growth replaces the ``embeddings`` parameter with a
   longer one, so an optimiser must be rebuilt or have its state padded with zero rows. A sorted
@@ -19,9 +19,11 @@ Conventions:
   first encoded code to reach such a corner replaces its value (fusion with weight 0).
 - **Query.** Trilinear interpolation of the 8 corner embeddings; a point whose voxel misses any
   corner is invalid (free space) and gets zeros. Differentiable w.r.t. the embeddings and the
-  point coordinates: a voxel table (complete voxels -> their 8 corner rows) gives one lookup per
-  point, and :func:`spslam.gather.weighted_gather` does the weighted sum (deterministic on the
-  CPU).
+  point coordinates: a block index of the complete voxels (:mod:`spslam.voxel_index`, extended
+  after each growth) gives each point its voxel's 8 corner rows, and
+  :func:`spslam.gather.weighted_gather` does the weighted sum (deterministic on the CPU).
+- **Memory** grows with the surface: corners, complete voxels and the index's 8^3-voxel blocks
+  (those holding a complete voxel) are all stored sparsely.
 """
 
 from __future__ import annotations
@@ -30,38 +32,11 @@ import torch
 from torch import Tensor, nn
 
 from .gather import weighted_gather
+from .keys import COORD_LIMIT, CORNER_OFFSETS, pack_coords, unpack_keys
+from .voxel_index import VoxelIndex, complete_voxels
 
 __all__ = ["CORNER_OFFSETS", "pack_coords", "unpack_keys", "dilate_keys", "point_voxels",
            "SparseVolume"]
-
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
-_MASK = (1 << _BITS) - 1
-
-CORNER_OFFSETS = torch.tensor([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)],
-                              dtype=torch.int64)
-"""(8, 3) int64 offsets from a voxel's index to its corners, in (a, b, c) lexicographic order."""
-
-
-def pack_coords(ijk: Tensor, check: bool = True) -> Tensor:
-    """Keys (...,) int64 of integer corner coordinates ijk (..., 3).
-
-    Raises when a coordinate is out of range, unless ``check`` is False (callers that already
-    bounded the coordinates; this avoids a device synchronisation)."""
-    if ijk.shape[-1] != 3:
-        raise ValueError(f"ijk must have shape (..., 3), got {tuple(ijk.shape)}")
-    ijk = ijk.long() + _OFFSET
-    if check and ijk.numel() and (ijk.min() < 0 or ijk.max() > _MASK):
-        raise ValueError(f"corner coordinates out of range +-{_OFFSET}")
-    return (ijk[..., 0] << (2 * _BITS)) | (ijk[..., 1] << _BITS) | ijk[..., 2]
-
-
-def unpack_keys(keys: Tensor) -> Tensor:
-    """Integer corner coordinates (..., 3) int64 of keys (...,); inverse of :func:`pack_coords`."""
-    keys = keys.long()
-    return torch.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK],
-                       dim=-1) - _OFFSET
-
 
 def point_voxels(points: Tensor, voxel_size: float) -> tuple[Tensor, Tensor, Tensor]:
     """Enclosing voxel of each point.
@@ -76,7 +51,7 @@ def point_voxels(points: Tensor, voxel_size: float) -> tuple[Tensor, Tensor, Ten
     if points.ndim != 2 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
     g = points / voxel_size
-    finite = torch.isfinite(g).all(-1) & (g.abs() < _OFFSET - 2).all(-1)
+    finite = torch.isfinite(g).all(-1) & (g.abs() < COORD_LIMIT - 2).all(-1)
     g = torch.where(finite[:, None], g, torch.zeros_like(g))
     base = torch.floor(g.detach())
     return base.long(), g - base, finite
@@ -120,7 +95,7 @@ class SparseVolume(nn.Module):
                              persistent=False)
         self.register_buffer("_sorted_keys", self.keys.clone(), persistent=False)
         self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
-        self._vox: tuple[Tensor, Tensor] | None = None  # voxel table, see _voxel_table
+        self._vox: VoxelIndex | None = None  # the complete voxels, see _voxel_index
         self._pending: list[Tensor] = []  # keys appended since the voxel table was last updated
 
     # ----------------------------------------------------------------- lookup
@@ -144,7 +119,7 @@ class SparseVolume(nn.Module):
         return super()._apply(fn, recurse)
 
     def _reindex(self) -> None:
-        # rows are append-only, so the voxel table stays valid: _voxel_table extends it
+        # rows are append-only, so the voxel index stays valid: _voxel_index extends it
         self._sorted_keys, order = torch.sort(self.keys)
         self._sorted_rows = order
 
@@ -246,55 +221,44 @@ class SparseVolume(nn.Module):
             feat (M, D) of the valid points, idx (M,) their indices in ``points``, valid (N,).
         """
         base, frac, finite = point_voxels(points, self.voxel_size)
-        vox_keys, vox_rows = self._voxel_table()
-        if vox_keys.numel() == 0 or points.shape[0] == 0:
+        vox = self._voxel_index()
+        if len(vox) == 0 or points.shape[0] == 0:
             valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
             idx = torch.zeros(0, dtype=torch.int64, device=points.device)
             return self.embeddings.new_zeros(0, self.embed_dim) + 0 * frac.sum(), idx, valid
-        keys = pack_coords(base, check=False)  # bounded by point_voxels
-        pos = torch.searchsorted(vox_keys, keys).clamp_max(vox_keys.numel() - 1)
-        valid = (vox_keys[pos] == keys) & finite
+        pos = vox.find(base)  # base is bounded by point_voxels
+        valid = (pos >= 0) & finite
         idx = torch.nonzero(valid).squeeze(1)
-        rows = vox_rows.index_select(0, pos.index_select(0, idx))  # (M, 8)
+        rows = vox.rows.index_select(0, pos.index_select(0, idx))  # (M, 8)
         off = CORNER_OFFSETS.to(base.device, frac.dtype)
         f = frac.index_select(0, idx)[:, None, :]
         w = (off * f + (1 - off) * (1 - f)).prod(dim=-1)  # (M, 8)
         return weighted_gather(self.embeddings, rows, w), idx, valid
 
-    def _voxel_table(self) -> tuple[Tensor, Tensor]:
-        """Sorted keys (V,) of the complete voxels and the rows (V, 8) of their corners (a
-        voxel's key is that of its lowest corner).
+    def _voxel_index(self) -> VoxelIndex:
+        """The complete voxels (:class:`spslam.voxel_index.VoxelIndex`).
 
         Built in full once (and after a load or a device move), then extended after each growth:
         rows never move and corners are never removed, so a complete voxel stays complete with
         the same rows, and a voxel completed by a growth has one of the appended corners. Only the
-        voxels around those corners are checked and merged in; the table equals a full rebuild.
+        voxels around those corners are checked and added; the set equals a full rebuild's.
         """
         if self._vox is None:
             self._pending = []
-            self._vox = self._complete_voxels(self._sorted_keys)
+            self._vox = VoxelIndex(self.keys.device)
+            self._vox.add(*complete_voxels(self.lookup, self._sorted_keys))
         elif self._pending:
             new = unpack_keys(torch.cat(self._pending))
             self._pending = []
             cand = torch.unique(pack_coords((new[:, None, :] - CORNER_OFFSETS.to(new.device))
                                             .reshape(-1, 3)))
-            keys, rows = self._complete_voxels(cand)
-            if keys.numel():
-                keys = torch.cat([self._vox[0], keys])
-                keys, order = torch.sort(keys)
-                self._vox = (keys, torch.cat([self._vox[1], rows]).index_select(0, order))
+            self._vox.add(*complete_voxels(self.lookup, cand))
         return self._vox
 
-    def _complete_voxels(self, keys: Tensor) -> tuple[Tensor, Tensor]:
-        """Those of the voxels with lowest-corner ``keys`` (sorted, unique) whose 8 corners are
-        allocated, and their corner rows (V, 8)."""
-        if self.num_corners == 0 or keys.numel() == 0:
-            empty = torch.zeros(0, dtype=torch.int64, device=self.keys.device)
-            return empty, empty.view(0, 8)
-        corners = pack_coords(unpack_keys(keys)[:, None, :] + CORNER_OFFSETS.to(keys.device))
-        rows, found = self.lookup(corners)
-        full = found.all(dim=1)
-        return keys[full], rows[full]
+    def _voxel_table(self) -> tuple[Tensor, Tensor]:
+        """Sorted keys (V,) of the complete voxels and the rows (V, 8) of their corners (a
+        voxel's key is that of its lowest corner)."""
+        return self._voxel_index().sorted()
 
     def forward(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """Same as :meth:`query`."""
@@ -312,7 +276,7 @@ class SparseVolume(nn.Module):
     @property
     def num_voxels(self) -> int:
         """Complete voxels: those whose 8 corners are allocated (queries inside them are valid)."""
-        return int(self._voxel_table()[0].numel())
+        return len(self._voxel_index())
 
     def bounds(self) -> tuple[Tensor, Tensor] | None:
         """World bounding box (bmin (3,), bmax (3,)) of the allocated corners; None when empty."""
