@@ -23,24 +23,20 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from pipeline.mcap_io import ScanReader  # noqa: E402
-from pipeline.recipes import load_recipe  # noqa: E402
-from pipeline.stages import ingest, slam  # noqa: E402
+from pipeline.stages import slam  # noqa: E402
 from pipeline.trajectory import read_tum  # noqa: E402
-from pipeline.workspace import Workspace  # noqa: E402
 from spslam.metrics import ate  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 
-from benchlib import bench_main, source  # noqa: E402
+from benchlib import bench_main, ingested  # noqa: E402
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
-    src = source(name, case, cache)
-    if src is None:
+    got = ingested(name, case, sets, cache, work)
+    if got is None:
         return {"case": name, "skipped": "source not present"}
-    ws = Workspace(work / name)
-    cfg = load_recipe(case["recipe"], sets)
-    ingest.run(ws, cfg, src, log=lambda m: None)
+    ws, cfg = got
     t0 = time.perf_counter()
     res = slam.run(ws, cfg, force=True, log=print)
     wall = time.perf_counter() - t0

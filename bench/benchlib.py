@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 import shutil
 import time
 from pathlib import Path
@@ -40,6 +41,22 @@ def source(name: str, case: dict, cache: Path) -> Path | None:
     return path
 
 
+def ingested(name: str, case: dict, sets: list[str], cache: Path, work: Path):
+    """``(workspace, config)`` of the case ingested into ``work / name`` with the overrides, or
+    None when its real data is absent."""
+    from pipeline.recipes import load_recipe
+    from pipeline.stages import ingest
+    from pipeline.workspace import Workspace
+
+    src = source(name, case, cache)
+    if src is None:
+        return None
+    ws = Workspace(work / name)
+    cfg = load_recipe(case["recipe"], sets)
+    ingest.run(ws, cfg, src, log=lambda m: None)
+    return ws, cfg
+
+
 def _seed_list(text: str) -> list[int]:
     try:
         seeds = [int(x) for x in text.split(",") if x.strip()]
@@ -67,6 +84,16 @@ def summarise(name: str, runs: list[dict]) -> dict:
         var = sum((v - mean) ** 2 for v in vals) / (len(vals) - 1) if len(vals) > 1 else 0.0
         out[key], out[f"{key}_std"] = round(mean, 3), round(var ** 0.5, 3)
     return out
+
+
+def result_tag(quick: bool, cases: list[str], seeds: list[int], sets: list[str]) -> str:
+    """The results file's suffix: what was asked for, so runs with other options do not
+    overwrite each other (``-quick-clean-seeds0_1-mapping.lr_pose0.0005``)."""
+    tag = "-quick" if quick else ""
+    tag += "".join(f"-{n}" for n in cases)
+    tag += f"-seeds{'_'.join(map(str, seeds))}" if seeds else ""
+    tag += "".join("-" + re.sub(r"[^A-Za-z0-9._]+", "", s) for s in sets)
+    return tag
 
 
 def bench_main(doc: str, benchmark: str, prefix: str,
@@ -106,9 +133,7 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     stamp = time.strftime("%Y-%m-%d")
-    tag = "-quick" if args.quick else ""
-    tag += "".join(f"-{n}" for n in names) if args.case else ""
-    tag += f"-seeds{'_'.join(map(str, args.seeds))}" if args.seeds else ""
+    tag = result_tag(args.quick, args.case or [], args.seeds or [], args.sets)
     args.out.mkdir(parents=True, exist_ok=True)
     base = args.out / f"{prefix}{stamp}-{platform.node()}{tag}"
     report = {"benchmark": benchmark, "date": stamp, "host": platform.node(),

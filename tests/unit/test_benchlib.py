@@ -1,4 +1,4 @@
-"""The benchmarks' shared helpers: the per-seed summary and the --seeds parser."""
+"""The benchmarks' shared helpers: per-seed summary, --seeds parser, results name."""
 
 import argparse
 import sys
@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
-from benchlib import _seed_list, summarise  # noqa: E402
+from benchlib import _seed_list, result_tag, summarise  # noqa: E402
 
 
 def test_summarise_means_and_sample_std_over_seeds():
@@ -33,3 +33,10 @@ def test_seed_list():
     for bad in ("", "a,b"):
         with pytest.raises(argparse.ArgumentTypeError):
             _seed_list(bad)
+
+
+def test_result_tag_names_every_option():
+    assert result_tag(False, [], [], []) == ""
+    assert result_tag(True, ["clean"], [0, 1], []) == "-quick-clean-seeds0_1"
+    assert (result_tag(False, ["clean", "noisy"], [], ["mapping.lr_pose=0.0005", "a.b=x/y"])
+            == "-clean-noisy-mapping.lr_pose0.0005-a.bxy")
