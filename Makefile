@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
 .PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam bench-pipeline \
-	bench-priors pretrain-encoder clean
+	bench-priors bench-ba-floor pretrain-encoder clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -42,6 +42,9 @@ bench-pipeline:
 
 bench-priors:
 	PYTHONPATH=. $(BIN)/python bench/bench_priors.py
+
+bench-ba-floor:
+	$(BIN)/python bench/bench_ba_floor.py --case clean --seeds 0,1,2
 
 # Retrain the shipped point-encoder weights from their recipe (deterministic on the CPU).
 pretrain-encoder:

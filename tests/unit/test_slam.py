@@ -164,3 +164,27 @@ def test_held_out_frames_never_enter_the_map(frames):
         n = slam.pixeldb.frame_pixels(k)[2].numel()
         assert (n == 0) == slam.held_out(k), (k, n)
     assert selected and all(2 not in ids and 5 not in ids for ids in selected)
+
+
+def test_ground_truth_entry_of_the_mapping_floor_benchmark(frames):
+    """bench/bench_ba_floor.py's loop enters every frame at its ground-truth pose relative to
+    frame 0 (mapping without iterations leaves them there), and mapping then moves them."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+    from bench_ba_floor import GroundTruthEntry
+
+    seq, K = frames
+    rel = [np.linalg.inv(seq[0][2].numpy()) @ gt.numpy() for _, _, gt in seq]
+    for iters, moved in ((0, False), (2, True)):
+        cfg = load_recipe("synthetic", FAST + [f"mapping.iters_first={iters}",
+                                               f"mapping.iters={iters}"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loop = GroundTruthEntry(cfg, K, 48, 36)
+        for rgb, depth, gt in seq:
+            loop.step(rgb, depth, gt)
+        err = np.abs(loop.poses_matrix().numpy() - np.stack(rel)).max()
+        assert (err > 1e-4) == moved, err
+        assert err < 0.05
