@@ -100,7 +100,7 @@ def _table(rows: list[dict]) -> str:
     for r in rows:
         cells = []
         for c in cols:
-            v = r.get(c, r.get("skipped", "") if c == "case" else "")
+            v = r.get(c, r.get("skipped", ""))
             if c == "curve_cm" and isinstance(v, dict):
                 v = " / ".join(f"{k}: {x}" for k, x in v.items())
             elif c == "overrides" and isinstance(v, list):

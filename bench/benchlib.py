@@ -11,7 +11,10 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from pipeline.recipes import load_recipe
+from pipeline.stages import ingest
 from pipeline.synth import SynthOptions, generate
+from pipeline.workspace import Workspace
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
@@ -44,10 +47,6 @@ def source(name: str, case: dict, cache: Path) -> Path | None:
 def ingested(name: str, case: dict, sets: list[str], cache: Path, work: Path):
     """``(workspace, config)`` of the case ingested into ``work / name`` with the overrides, or
     None when its real data is absent."""
-    from pipeline.recipes import load_recipe
-    from pipeline.stages import ingest
-    from pipeline.workspace import Workspace
-
     src = source(name, case, cache)
     if src is None:
         return None
