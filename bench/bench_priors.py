@@ -1,14 +1,21 @@
 """Scene-priors ablation: how fast mapping converges with encoder-initialised voxel embeddings.
 
 On a generated noisy scene (60 frames at 320x240 by default), map with the ground-truth poses
-(``tracking.enabled=false``) under three settings:
+(``tracking.enabled=false``) under five settings:
 
 - ``encoder``: the shipped pretrained point encoder initialises and fuses the embeddings (the
-  paper; ``volume.fusion=true``, which the recipes leave off);
+  paper; ``volume.fusion=true``, which the recipes leave off), and the geometry decoder starts
+  from the decoder pretrained with it (``encoder.init_decoder``, the default);
 - ``random``: the same volume (same corners) with seeded N(0, 0.01) embeddings
-  (``encoder.init=normal``);
+  (``encoder.init=normal``) and a seeded random decoder;
 - ``fusion-off``: the encoder, but already allocated corners (dilation-band corners included) are
-  never updated (``volume.fusion=false``).
+  never updated (``volume.fusion=false``);
+- ``random, xyz decoder``: random init with a decoder that also sees the world coordinates
+  (``decoder.point_input=world``; the default ``none`` is what the pretrained decoder takes), in
+  case random init is better off with them: the verdict compares the encoder with the better of
+  the two random settings;
+- ``encoder, random decoder``: the encoder's codes but a seeded random decoder
+  (``encoder.init_decoder=false``): what the pretrained decoder adds.
 
 For each, the first frame is mapped with the recipe's ``mapping.iters_first`` iterations (the same
 state for every iteration count; the encoder and fusion-off settings share it, as fusion only
@@ -18,7 +25,7 @@ stage's steps) is compared with the generated ground-truth mesh (culled to what 
 F1 at 5 cm on 100 000 points per mesh. Results go to ``bench/results/priors-<date>.json``,
 ``.md`` and ``.png``. Run on a quiet machine; F1 does not depend on the timing.
 
-    python bench/bench_priors.py                    # about 15-20 min on 2 cores
+    python bench/bench_priors.py                    # about 10 min on 2 cores
     python bench/bench_priors.py --iters 1 5 --frames 20
 """
 
@@ -47,8 +54,14 @@ from spslam.slam import SpSlam
 
 HERE = Path(__file__).resolve().parent
 SETTINGS = {"encoder": ["volume.fusion=true"], "random": ["encoder.init=normal"],
-            "fusion-off": ["volume.fusion=false"]}
-FIRST_STATE = {"encoder": "encoder", "random": "random", "fusion-off": "encoder"}
+            "fusion-off": ["volume.fusion=false"],
+            "random, xyz decoder": ["encoder.init=normal", "decoder.point_input=world"],
+            "encoder, random decoder": ["volume.fusion=true", "encoder.init_decoder=false"]}
+FIRST_STATE = {"encoder": "encoder", "random": "random", "fusion-off": "encoder",
+               "random, xyz decoder": "random, xyz decoder",
+               "encoder, random decoder": "encoder, random decoder"}
+BASELINES = ("random", "random, xyz decoder")
+"""The random-init settings; the verdict compares the encoder with the best of them."""
 """Which first-frame state each setting starts from (fusion acts from the second frame on)."""
 
 
@@ -121,15 +134,18 @@ def _table(rows: list[dict], iters: list[int]) -> str:
 
 
 def _verdict(rows: list[dict]) -> dict:
-    """At how many iterations the encoder first reaches random init's F1 at its most iterations."""
-    rand = sorted((r for r in rows if r["setting"] == "random"), key=lambda r: r["iters"])
+    """At how many iterations the encoder first reaches the best random init's F1 at its most
+    iterations (the best of the :data:`BASELINES`)."""
+    most = max((r["iters"] for r in rows if r["setting"] in BASELINES), default=None)
+    rand = [r for r in rows if r["setting"] in BASELINES and r["iters"] == most]
     enc = sorted((r for r in rows if r["setting"] == "encoder"), key=lambda r: r["iters"])
     if not rand or not enc:
         return {}
-    target = rand[-1]["f1_pct"]
+    best = max(rand, key=lambda r: r["f1_pct"])
+    target = best["f1_pct"]
     hit = next((r["iters"] for r in enc if r["f1_pct"] >= target), None)
-    return {"random_f1_at_max_iters": target, "random_max_iters": rand[-1]["iters"],
-            "encoder_iters_to_reach_it": hit,
+    return {"random_f1_at_max_iters": target, "random_max_iters": most,
+            "random_setting": best["setting"], "encoder_iters_to_reach_it": hit,
             "encoder_reaches_it_within_5": hit is not None and hit <= 5}
 
 
@@ -145,7 +161,8 @@ def _write(out: Path, report: dict, iters: list[int]) -> Path:
                 logx=True)
     v = report["verdict"]
     md = [f"# Scene-priors ablation, {report['date']}", "", report["protocol"], "",
-          _table(rows, iters), f"Random init reaches F1 {v.get('random_f1_at_max_iters')} % at "
+          _table(rows, iters), f"The best random init ({v.get('random_setting')}) reaches F1 "
+          f"{v.get('random_f1_at_max_iters')} % at "
           f"{v.get('random_max_iters')} iterations; the encoder reaches it at "
           f"{v.get('encoder_iters_to_reach_it')} iterations.", ""]
     base.with_suffix(".md").write_text("\n".join(md) + "\n")

@@ -74,7 +74,9 @@ def run_pretrain(out: Path, cfg: PretrainConfig, log: Callable[[str], None] = pr
               "val_l1": res.val_l1, "val_total": res.val_total, "final_val_l1": res.val_l1[-1],
               "train_seconds": round(res.seconds, 1), "torch": torch.__version__,
               "machine": platform.machine()}
-    digest = save_encoder(out, res.encoder, record)
+    digest = save_encoder(out, res.encoder, record, res.decoder,
+                          {"hidden": cfg.decoder_hidden, "layers": cfg.decoder_layers,
+                           "point_input": cfg.point_input})
     losses = out.with_name(out.stem + "_loss.json")
     losses.write_text(json.dumps({"train_loss": res.train_loss, "val_steps": res.val_steps,
                                   "val_l1": res.val_l1, "val_total": res.val_total,

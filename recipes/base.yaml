@@ -12,12 +12,14 @@ volume:
 encoder:
   hidden: 64
   weights: shipped
+  init_decoder: true        # the geometry decoder starts from the one pretrained with the encoder
   pixel_stride: 2           # encode every 2nd pixel per axis (not in the paper; 3.5x cheaper)
 triplane:
   cell: 0.04
 decoder:
   hidden: 32
   layers: 2
+  point_input: none         # F_g sees the interpolated embedding only (translation-invariant)
 render:
   n_uniform: 32
   n_surface: 11

@@ -68,6 +68,10 @@ class EncoderConfig:
     nothing is encoded or fused)."""
     init_std: float = 0.01
     """Standard deviation of the 'normal' embedding init."""
+    init_decoder: bool = True
+    """With ``init: encoder``, start the geometry decoder from the decoder pretrained with the
+    encoder (stored in the weights file; its architecture must match ``decoder.*``), so the
+    encoded codes are decoded right from the first frame. False: a seeded random decoder."""
     full_weight_points: int = 32
     """A corner's frame weight is min(n / full_weight_points, 1), with n the points pooled there."""
     normal_radius_px: int = 2
@@ -97,6 +101,13 @@ class DecoderConfig:
     """Hidden width of the geometry and colour decoders (2 layers each)."""
     layers: int = 2
     """Number of hidden layers of each decoder."""
+    point_input: str = "none"
+    """What of the point the geometry decoder sees beside its interpolated embedding (the
+    paper's F(p, TriLerp(p, V_g)) leaves it open): 'none' (default: the embedding alone, so the
+    decoder is translation-invariant and the one pretrained with the encoder fits it), 'world'
+    (the world coordinates) or 'periodic' (sin and cos of 2 pi x / voxel size per axis). A world-
+    coordinate decoder fitted on the first frames cannot decode the codes of surfaces facing other
+    ways (measured on the noisy 60-frame scene: a wall missing after 5 iterations per step)."""
 
 
 @dataclass(frozen=True)

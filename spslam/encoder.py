@@ -29,7 +29,7 @@ from .volume import CORNER_OFFSETS, pack_coords, point_voxels
 
 __all__ = ["PointEncoder", "EncoderWeightsError", "frame_points", "corner_pairs", "encode_frame",
            "load_encoder", "save_encoder", "sidecar", "file_sha256", "seeded_init_",
-           "SHIPPED_WEIGHTS"]
+           "SHIPPED_WEIGHTS", "load_prior_decoder", "weights_path"]
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "point_encoder.pt"
 """Where the pretrained point-encoder weights are shipped."""
@@ -173,14 +173,21 @@ def sidecar(path: str | Path) -> Path:
     return Path(path).with_suffix(".json")
 
 
-def save_encoder(path: str | Path, encoder: PointEncoder, record: dict) -> str:
-    """Write ``{"state_dict", "config"}`` to ``path`` and ``record`` plus the file's sha256 and
-    the architecture to :func:`sidecar` (both byte-for-byte reproducible for the same weights:
-    serialised in memory, keys sorted). Returns the sha256."""
+def save_encoder(path: str | Path, encoder: PointEncoder, record: dict,
+                 decoder: nn.Module | None = None, decoder_arch: dict | None = None) -> str:
+    """Write ``{"state_dict", "config"}`` (plus ``"decoder"``, the pretrained geometry decoder's
+    state, when given, its architecture ``decoder_arch`` under ``config["decoder"]``) to ``path``
+    and ``record`` plus the file's sha256 and the architecture to :func:`sidecar` (both
+    byte-for-byte reproducible for the same weights: serialised in memory, keys sorted). Returns
+    the sha256."""
     arch = {"hidden": encoder.hidden, "embed_dim": encoder.embed_dim}
     state = {k: v.detach().cpu().clone() for k, v in encoder.state_dict().items()}
+    blob = {"state_dict": state, "config": arch}
+    if decoder is not None:
+        arch["decoder"] = dict(decoder_arch or {})
+        blob["decoder"] = {k: v.detach().cpu().clone() for k, v in decoder.state_dict().items()}
     buf = io.BytesIO()
-    torch.save({"state_dict": state, "config": arch}, buf)
+    torch.save(blob, buf)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(buf.getvalue())
@@ -206,11 +213,15 @@ def _check_hash(path: Path, required: bool) -> None:
                                         f"{side.name} ({str(expected)[:12]}...)")
 
 
-def _read_state(path: Path, enc: PointEncoder) -> dict:
+def _load_blob(path: Path):
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a damaged or foreign file: any unpickling / zip error
         raise EncoderWeightsError(path, f"unreadable weights file ({type(e).__name__})") from None
+
+
+def _read_state(path: Path, enc: PointEncoder) -> dict:
+    state = _load_blob(path)
     if isinstance(state, dict) and "state_dict" in state:
         state = state["state_dict"]
     want = {k: tuple(v.shape) for k, v in enc.state_dict().items()}
@@ -247,3 +258,45 @@ def load_encoder(spec: str, seed: int, device: torch.device | str = "cpu", hidde
         _check_hash(path, required=spec == "shipped")
         enc.load_state_dict(_read_state(path, enc))
     return enc.to(device).eval()
+
+
+def weights_path(spec: str) -> Path | None:
+    """The weights file of an ``encoder.weights`` spec ('shipped', 'random' or a path); None for
+    'random'."""
+    if spec == "random":
+        return None
+    return SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
+
+
+def load_prior_decoder(spec: str, decoder: nn.Module, arch: dict) -> None:
+    """Initialise ``decoder`` (the scene field's geometry decoder, architecture ``arch``: its
+    ``hidden``, ``layers`` and ``point_input``) from the pretrained decoder stored with the
+    encoder weights of ``spec`` (hash checked as in :func:`load_encoder`).
+
+    Raises:
+        EncoderWeightsError: 'random' weights, a file without a decoder (written before the
+            decoder was shipped), or a decoder of another architecture.
+    """
+    path = weights_path(spec)
+    if path is None:
+        raise EncoderWeightsError("random", "a random encoder has no pretrained decoder "
+                                            "(set encoder.init_decoder=false)")
+    if not path.is_file():
+        raise EncoderWeightsError(path, "point-encoder weights file not found")
+    _check_hash(path, required=spec == "shipped")
+    blob = _load_blob(path)
+    saved = blob.get("config", {}).get("decoder") if isinstance(blob, dict) else None
+    if not isinstance(blob, dict) or "decoder" not in blob or not isinstance(saved, dict):
+        raise EncoderWeightsError(path, "holds no pretrained geometry decoder (retrain it with "
+                                        "pretrain-encoder, or set encoder.init_decoder=false)")
+    want = {k: arch[k] for k in ("hidden", "layers", "point_input")}
+    got = {k: saved.get(k) for k in want}
+    if got != want:
+        raise EncoderWeightsError(path, f"its decoder ({got}) does not fit the scene's geometry "
+                                        f"decoder ({want}); set encoder.init_decoder=false or "
+                                        f"match decoder.*")
+    try:
+        decoder.load_state_dict(blob["decoder"])
+    except (RuntimeError, KeyError) as e:
+        raise EncoderWeightsError(path, f"its decoder does not load ({str(e).splitlines()[0]})"
+                                  ) from None

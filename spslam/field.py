@@ -1,8 +1,10 @@
 """The scene field: sparse volume + tri-plane + two shallow decoders -> (tsdf, rgb).
 
-- Geometry: ``t = tanh(F_g([TriLerp(p, V_g), p]))``, the input being the 8-dim interpolated
-  embedding concatenated with the world xyz. ``t`` in [-1, 1] is the TSDF normalised by the
-  truncation tr (metric SDF = t * tr), positive in front of the surface (free space).
+- Geometry: ``t = tanh(F_g([TriLerp(p, V_g), phi(p)]))``, the input being the 8-dim interpolated
+  embedding concatenated with the point features ``phi(p)`` of ``decoder.point_input``: none by
+  default (:func:`point_features`), so F_g is translation-invariant and the decoder pretrained
+  with the point encoder (:mod:`spslam.pretrain`) initialises it. ``t`` in [-1, 1] is the TSDF
+  normalised by the truncation tr (metric SDF = t * tr), positive in front of the surface.
 - Colour: ``c = sigmoid(F_c(f_xy + f_xz + f_yz))`` in [0, 1].
 - Points outside the allocated voxels are invalid: ``t = 1`` (free space), with no gradient; their
   colour is still decoded (the tri-plane covers free space).
@@ -25,7 +27,33 @@ from .triplane import Triplane
 from .volume import (CORNER_OFFSETS, SparseVolume, dilate_keys, pack_coords, point_voxels,
                      unpack_keys)
 
-__all__ = ["SceneField", "IntegrateStats", "mlp"]
+__all__ = ["SceneField", "IntegrateStats", "mlp", "point_features", "POINT_FEATURES",
+           "geometry_decoder"]
+
+POINT_FEATURES = {"world": 3, "periodic": 6, "none": 0}
+"""Width of the point input of the geometry decoder for each ``decoder.point_input``."""
+
+
+def point_features(points: Tensor, mode: str, voxel_size: float) -> Tensor:
+    """The geometry decoder's point input (N, POINT_FEATURES[mode]): the world coordinates
+    ('world'), sin and cos of 2 pi x / voxel_size per axis ('periodic'), or nothing ('none')."""
+    if mode == "world":
+        return points
+    if mode == "periodic":
+        a = points * (2 * torch.pi / voxel_size)
+        return torch.cat([torch.sin(a), torch.cos(a)], dim=-1)
+    if mode == "none":
+        return points[:, :0]
+    raise ValueError(f"decoder.point_input must be one of {sorted(POINT_FEATURES)}, got {mode!r}")
+
+
+def geometry_decoder(embed_dim: int, hidden: int, layers: int, point_input: str) -> nn.Sequential:
+    """The geometry decoder's MLP: [embedding, point features] -> 1 (tanh applied by the caller);
+    the pretraining's auxiliary decoder is built by this too, so it can initialise the field's."""
+    if point_input not in POINT_FEATURES:
+        raise ValueError(f"decoder.point_input must be one of {sorted(POINT_FEATURES)}, got "
+                         f"{point_input!r}")
+    return mlp(embed_dim + POINT_FEATURES[point_input], hidden, layers, 1)
 
 
 def mlp(n_in: int, hidden: int, layers: int, n_out: int) -> nn.Sequential:
@@ -65,7 +93,9 @@ class SceneField(nn.Module):
         v, tp, dec = cfg.volume, cfg.triplane, cfg.decoder
         self.volume = SparseVolume(v.voxel_size, v.embed_dim, device, dtype)
         self.triplane = Triplane(tp.cell, tp.feat_dim, tp.init_std, cfg.seed + 2, device, dtype)
-        self.geo_decoder = seeded_init_(mlp(v.embed_dim + 3, dec.hidden, dec.layers, 1), cfg.seed)
+        self.point_input = dec.point_input
+        self.geo_decoder = seeded_init_(geometry_decoder(v.embed_dim, dec.hidden, dec.layers,
+                                                         dec.point_input), cfg.seed)
         self.color_decoder = seeded_init_(mlp(tp.feat_dim, dec.hidden, dec.layers, 3), cfg.seed + 1)
         self.geo_decoder.to(device, dtype)
         self.color_decoder.to(device, dtype)
@@ -89,7 +119,9 @@ class SceneField(nn.Module):
         if points.ndim != 2 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
         emb, idx, valid = self.volume.query_valid(points)
-        x = torch.cat([emb, points.to(emb).index_select(0, idx)], dim=-1)
+        p = point_features(points.to(emb).index_select(0, idx), self.point_input,
+                           self.volume.voxel_size)
+        x = torch.cat([emb, p], dim=-1)
         t = torch.tanh(self.geo_decoder(x)[:, 0])
         tsdf = torch.ones(points.shape[0], dtype=emb.dtype, device=emb.device)
         return tsdf.index_put((idx,), t), valid

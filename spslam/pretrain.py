@@ -4,10 +4,13 @@ Each training example is one depth view of a random shape (:mod:`spslam.shapes`)
 Kinect-like noise. It goes through the SLAM pass's own code path:
 :func:`spslam.encoder.frame_points` (back-projection and the finite-difference normals) and
 :func:`spslam.encoder.encode_frame` (codes mean-pooled at the 4 cm voxel corners of the points).
-Around every encoded corner ``c``, ``queries_per_corner`` points ``q = c + u * voxel_size`` with
-``u`` uniform in [-1, 1]^3 are labelled with the shape's exact SDF, truncated at ``truncation``
-and normalised by it (the scene field's TSDF convention). An auxiliary decoder predicts that TSDF
-from ``[code_c, u]`` (tanh output). Loss: L1 on the normalised TSDF + ``code_reg`` x the mean L2
+In every voxel that holds a point (so all its 8 corners are encoded), ``queries_per_voxel``
+uniform points are labelled with the shape's exact SDF, truncated at ``truncation`` and
+normalised by it (the scene field's TSDF convention). The auxiliary decoder predicts that TSDF
+from the trilinear interpolation of the 8 corner codes at the query, exactly as the scene field's
+geometry decoder does (:func:`spslam.field.geometry_decoder`: same width, depth, point input and
+tanh), so the trained decoder can initialise the field's and the codes are decoded right from the
+first frame, in every orientation. Loss: L1 on the normalised TSDF + ``code_reg`` x the mean L2
 norm of the codes; Adam.
 
 Determinism: one seed, CPU generators only, ``torch.use_deterministic_algorithms`` and a fixed
@@ -16,6 +19,7 @@ thread count: the same config gives the same weights bit for bit on the same mac
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -23,11 +27,11 @@ from typing import Callable
 import torch
 from torch import Tensor
 
-from .encoder import PointEncoder, corner_pairs, encode_frame, frame_points, seeded_init_
-from .field import mlp
+from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
+from .field import geometry_decoder, point_features
 from .shapes import SDF, crop_intrinsics, kinect_noise, look_at, random_shape, render_depth, \
     surface_point
-from .volume import unpack_keys
+from .volume import CORNER_OFFSETS, pack_coords, point_voxels, unpack_keys
 
 __all__ = ["PretrainConfig", "PretrainResult", "View", "make_view", "pretrain"]
 
@@ -39,7 +43,7 @@ class PretrainConfig:
     threads: int = 1
     """torch intra-op threads (fixed, for reproducible numbers; 1 is as fast as 2 for these small
     matrices on a busy 2-core machine)."""
-    steps: int = 600
+    steps: int = 1200
     """Optimiser steps."""
     views_per_step: int = 4
     """Depth views (one random shape each) per step."""
@@ -56,8 +60,8 @@ class PretrainConfig:
     """Farthest camera distance to the viewed surface point, metres."""
     noisy_fraction: float = 0.5
     """Fraction of the views with Kinect-like depth noise."""
-    queries_per_corner: int = 8
-    """SDF query points drawn around every encoded corner."""
+    queries_per_voxel: int = 8
+    """SDF query points drawn uniformly in every voxel that holds a point."""
     voxel_size: float = 0.04
     """Voxel edge, metres (the SLAM volume's)."""
     truncation: float = 0.08
@@ -70,10 +74,18 @@ class PretrainConfig:
     """Hidden width of the encoder (6 -> 64 -> 64 -> 64 -> 8)."""
     embed_dim: int = 8
     """Code dimension."""
-    decoder_hidden: int = 64
-    """Hidden width of the auxiliary decoder (2 hidden layers)."""
+    decoder_hidden: int = 32
+    """Hidden width of the auxiliary decoder (the scene field's geometry decoder's)."""
+    decoder_layers: int = 2
+    """Hidden layers of the auxiliary decoder (the geometry decoder's)."""
+    point_input: str = "none"
+    """The decoder's point input beside the code (``decoder.point_input`` of the scan recipe
+    that the decoder is to initialise)."""
     lr: float = 1e-3
-    """Adam learning rate (encoder and decoder)."""
+    """Adam learning rate (encoder and decoder) at the first step."""
+    lr_final: float = 0.1
+    """The rate falls along a cosine to this fraction of ``lr`` at the last step, so the final
+    weights settle instead of stopping at a random point of constant-rate noise."""
     code_reg: float = 0.001
     """Weight of the mean code norm in the loss."""
     val_views: int = 64
@@ -90,10 +102,10 @@ class View:
     """(N, 3) world points, float32."""
     normals: Tensor
     """(N, 3) world normals, float32."""
-    offsets: Tensor
-    """(K, Q, 3) query offsets from the corners in voxel units, float32."""
+    queries: Tensor
+    """(M, 3) world query points inside the voxels that hold points, float32."""
     targets: Tensor
-    """(K, Q) normalised truncated SDF at the queries, float32."""
+    """(M,) normalised truncated SDF at the queries, float32."""
 
 
 @dataclass
@@ -110,14 +122,27 @@ class PretrainResult:
     seconds: float = 0.0
 
 
-def _labels(f: SDF, keys: Tensor, cfg: PretrainConfig, gen: torch.Generator
+def _labels(f: SDF, points: Tensor, cfg: PretrainConfig, gen: torch.Generator
             ) -> tuple[Tensor, Tensor]:
-    corners = unpack_keys(keys).to(torch.float64) * cfg.voxel_size
-    u = torch.rand(keys.numel(), cfg.queries_per_corner, 3, generator=gen,
-                   dtype=torch.float64) * 2 - 1
-    q = corners[:, None, :] + u * cfg.voxel_size
-    sdf = f(q.reshape(-1, 3)).reshape(u.shape[:2])
-    return u.float(), (sdf / cfg.truncation).clamp(-1.0, 1.0).float()
+    base = point_voxels(points, cfg.voxel_size)[0]
+    vox = unpack_keys(torch.unique(pack_coords(base))).to(torch.float64)
+    u = torch.rand(vox.shape[0], cfg.queries_per_voxel, 3, generator=gen, dtype=torch.float64)
+    q = ((vox[:, None, :] + u) * cfg.voxel_size).reshape(-1, 3)
+    return q.float(), (f(q) / cfg.truncation).clamp(-1.0, 1.0).float()
+
+
+def interpolate_codes(keys: Tensor, codes: Tensor, points: Tensor, voxel_size: float) -> Tensor:
+    """Trilinear interpolation (M, D) at ``points`` (M, 3) of the codes (K, D) at the sorted
+    corner keys (K,) (the scene volume's convention; a missing corner counts as a zero code).
+    Differentiable w.r.t. the codes."""
+    base, frac, _ = point_voxels(points, voxel_size)
+    off = CORNER_OFFSETS.to(base.device)
+    ck = pack_coords(base[:, None, :] + off)  # (M, 8)
+    idx = torch.searchsorted(keys, ck).clamp_max(keys.numel() - 1)
+    found = keys[idx] == ck
+    f = frac.to(codes.dtype)[:, None, :]
+    w = torch.where(off.bool(), f, 1 - f).prod(-1) * found
+    return (codes[idx] * w[..., None]).sum(1)
 
 
 def make_view(cfg: PretrainConfig, gen: torch.Generator) -> View:
@@ -130,9 +155,8 @@ def make_view(cfg: PretrainConfig, gen: torch.Generator) -> View:
     if float(torch.rand(1, generator=gen, dtype=torch.float64)) < cfg.noisy_fraction:
         depth = kinect_noise(depth, cos, gen)
     pts, nrm = frame_points(depth.float(), K.float(), T.float(), 0.1, 10.0, cfg.normal_radius_px)
-    keys = corner_pairs(pts, nrm, cfg.voxel_size)[0]
-    offsets, targets = _labels(f, keys, cfg, gen)
-    return View(pts, nrm, offsets, targets)
+    queries, targets = _labels(f, pts, cfg, gen)
+    return View(pts, nrm, queries, targets)
 
 
 def _loss(view: View, encoder: PointEncoder, decoder: torch.nn.Module, cfg: PretrainConfig
@@ -140,11 +164,11 @@ def _loss(view: View, encoder: PointEncoder, decoder: torch.nn.Module, cfg: Pret
     """(total, l1) of one view; None when the view has no point."""
     if view.points.shape[0] == 0:
         return None
-    _, codes, _ = encode_frame(view.points, view.normals, cfg.voxel_size, encoder,
-                               cfg.full_weight_points)
-    Q = view.offsets.shape[1]
-    x = torch.cat([codes[:, None, :].expand(-1, Q, -1), view.offsets], dim=-1)
-    pred = torch.tanh(decoder(x.reshape(-1, x.shape[-1]))[:, 0]).reshape(view.targets.shape)
+    keys, codes, _ = encode_frame(view.points, view.normals, cfg.voxel_size, encoder,
+                                  cfg.full_weight_points)
+    emb = interpolate_codes(keys, codes, view.queries, cfg.voxel_size)
+    x = torch.cat([emb, point_features(view.queries, cfg.point_input, cfg.voxel_size)], dim=-1)
+    pred = torch.tanh(decoder(x)[:, 0])
     l1 = (pred - view.targets).abs().mean()
     return l1 + cfg.code_reg * codes.norm(dim=-1).mean(), l1
 
@@ -169,6 +193,13 @@ def _step(batch: list[View], encoder, decoder, opt, cfg: PretrainConfig) -> floa
     loss.backward()
     opt.step()
     return float(loss.detach())
+
+
+def _rate(cfg: PretrainConfig, done: int) -> float:
+    """Learning rate after ``done`` steps: cosine from ``lr`` (0 done) to ``lr * lr_final``
+    (``steps - 1`` done, the last step's)."""
+    t = min(done / max(cfg.steps - 1, 1), 1.0)
+    return cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
 
 
 def pretrain(cfg: PretrainConfig, progress: Callable[[int, int, float], None] | None = None
@@ -196,7 +227,8 @@ def pretrain(cfg: PretrainConfig, progress: Callable[[int, int, float], None] | 
 def _train(cfg: PretrainConfig, progress) -> PretrainResult:
     t0 = time.perf_counter()
     encoder = seeded_init_(PointEncoder(cfg.hidden, cfg.embed_dim), cfg.seed)
-    decoder = seeded_init_(mlp(cfg.embed_dim + 3, cfg.decoder_hidden, 2, 1), cfg.seed + 1)
+    decoder = seeded_init_(geometry_decoder(cfg.embed_dim, cfg.decoder_hidden,
+                                            cfg.decoder_layers, cfg.point_input), cfg.seed + 1)
     opt = torch.optim.Adam(list(encoder.parameters()) + list(decoder.parameters()), lr=cfg.lr)
     val_gen = torch.Generator().manual_seed(cfg.seed + 1)
     val = [make_view(cfg, val_gen) for _ in range(cfg.val_views)]
@@ -213,6 +245,8 @@ def _train(cfg: PretrainConfig, progress) -> PretrainResult:
     for step in range(1, cfg.steps + 1):
         batch = [make_view(cfg, gen) for _ in range(cfg.views_per_step)]
         res.train_loss.append(_step(batch, encoder, decoder, opt, cfg))
+        for g in opt.param_groups:  # the rate of the next step
+            g["lr"] = _rate(cfg, step)
         if step % cfg.val_every == 0 or step == cfg.steps:
             validate(step)
         if progress is not None:

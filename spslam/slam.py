@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from spslam.config import Config
-from spslam.encoder import load_encoder
+from spslam.encoder import load_encoder, load_prior_decoder
 from spslam.field import SceneField
 from spslam.geometry import matrix_to_pose7, pose7_to_matrix
 from spslam.mapping import map_step
@@ -72,6 +72,12 @@ class SpSlam:
                              f"'{cfg.encoder.init}'")
         self.encoder = load_encoder(cfg.encoder.weights, cfg.seed, self.device, cfg.encoder.hidden,
                                     cfg.volume.embed_dim)
+        if cfg.encoder.init == "encoder" and cfg.encoder.init_decoder \
+                and cfg.encoder.weights != "random":
+            d = cfg.decoder
+            load_prior_decoder(cfg.encoder.weights, self.field.geo_decoder,
+                               {"hidden": d.hidden, "layers": d.layers,
+                                "point_input": d.point_input})
         self.pixeldb = PixelDB(cfg.pixeldb.per_frame, self.device,
                                min_depth=cfg.volume.min_depth, max_depth=cfg.volume.max_depth)
         self.poses = torch.zeros(0, 7, device=self.device)

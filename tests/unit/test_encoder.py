@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -6,8 +7,9 @@ from torch.autograd import gradcheck
 
 from spslam import encoder as encmod
 from spslam.encoder import (SHIPPED_WEIGHTS, EncoderWeightsError, PointEncoder, encode_frame,
-                            file_sha256, frame_points, load_encoder, save_encoder, seeded_init_,
-                            sidecar)
+                            file_sha256, frame_points, load_encoder, load_prior_decoder,
+                            save_encoder, seeded_init_, sidecar)
+from spslam.field import geometry_decoder
 from spslam.volume import CORNER_OFFSETS, pack_coords
 
 VS = 0.04
@@ -117,7 +119,8 @@ def test_shipped_weights_load_with_their_hash():
     rec = json.loads(sidecar(SHIPPED_WEIGHTS).read_text())
     assert rec["sha256"] == file_sha256(SHIPPED_WEIGHTS)
     assert SHIPPED_WEIGHTS.stat().st_size < 1_000_000
-    assert rec["architecture"] == {"hidden": 64, "embed_dim": 8} and "seed" in rec
+    assert rec["architecture"] == {"hidden": 64, "embed_dim": 8, "decoder": {
+        "hidden": 32, "layers": 2, "point_input": "none"}} and "seed" in rec
     assert rec["val_l1"][-1] < rec["val_l1"][0]
     enc = load_encoder("shipped", 0)
     assert not torch.equal(enc.net[0].weight, load_encoder("random", 0).net[0].weight)
@@ -152,6 +155,44 @@ def test_wrong_architecture_is_a_clear_error(tmp_path):
     sidecar(path).unlink()
     with pytest.raises(EncoderWeightsError, match="unreadable weights file"):
         load_encoder(str(path), 0)
+
+
+ARCH = {"hidden": 32, "layers": 2, "point_input": "none"}
+
+
+def test_pretrained_decoder_round_trip_and_errors(tmp_path):
+    path = tmp_path / "w.pt"
+    dec = seeded_init_(geometry_decoder(8, 32, 2, "none"), 3)
+    save_encoder(path, load_encoder("random", 1), {"seed": 1}, dec, ARCH)
+    assert load_encoder(str(path), 0) is not None  # the encoder loads as before
+    field_dec = seeded_init_(geometry_decoder(8, 32, 2, "none"), 0)
+    load_prior_decoder(str(path), field_dec, ARCH)
+    for (k, a), b in zip(dec.state_dict().items(), field_dec.state_dict().values()):
+        assert torch.equal(a, b), k
+    other = {**ARCH, "point_input": "world"}
+    with pytest.raises(EncoderWeightsError, match=r"w.pt: its decoder .*'none'.* does not fit "
+                                                  r"the scene's geometry decoder .*'world'"):
+        load_prior_decoder(str(path), geometry_decoder(8, 32, 2, "world"), other)
+    with pytest.raises(EncoderWeightsError, match="random encoder has no pretrained decoder"):
+        load_prior_decoder("random", field_dec, ARCH)
+    save_encoder(path, load_encoder("random", 1), {"seed": 1})  # an encoder-only file
+    with pytest.raises(EncoderWeightsError, match=r"w.pt: holds no pretrained geometry decoder"):
+        load_prior_decoder(str(path), field_dec, ARCH)
+    with pytest.raises(EncoderWeightsError, match="not found"):
+        load_prior_decoder(str(tmp_path / "missing.pt"), field_dec, ARCH)
+
+
+def test_shipped_decoder_initialises_the_scene_field():
+    from spslam.config import Config
+    from spslam.slam import SpSlam
+
+    K = torch.tensor([[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]])
+    shipped = SpSlam(Config(), K, 32, 24).field.geo_decoder.state_dict()
+    blob = torch.load(SHIPPED_WEIGHTS, weights_only=True)
+    assert all(torch.equal(shipped[k], v) for k, v in blob["decoder"].items())
+    cfg = Config()
+    plain = SpSlam(replace(cfg, encoder=replace(cfg.encoder, init_decoder=False)), K, 32, 24)
+    assert not torch.equal(plain.field.geo_decoder.state_dict()["0.weight"], shipped["0.weight"])
 
 
 def test_frame_points_back_project_a_plane():

@@ -5,9 +5,9 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from spslam.config import Config, EncoderConfig, VolumeConfig
+from spslam.config import Config, DecoderConfig, EncoderConfig, VolumeConfig
 from spslam.encoder import load_encoder
-from spslam.field import SceneField, mlp
+from spslam.field import SceneField, mlp, point_features
 from spslam.geometry import matrix_to_pose7, pixel_rays
 
 K = torch.tensor([[30.0, 0.0, 15.5], [0.0, 30.0, 11.5], [0.0, 0.0, 1.0]])
@@ -42,8 +42,24 @@ def test_decoder_architecture():
     geo = [(m.in_features, m.out_features) for m in f.geo_decoder if isinstance(m, torch.nn.Linear)]
     col = [(m.in_features, m.out_features) for m in f.color_decoder
            if isinstance(m, torch.nn.Linear)]
-    assert geo == [(11, 32), (32, 32), (32, 1)] and col == [(32, 32), (32, 32), (32, 3)]
+    assert geo == [(8, 32), (32, 32), (32, 1)] and col == [(32, 32), (32, 32), (32, 3)]
     assert len(mlp(4, 8, 0, 2)) == 1
+    for mode, n_in in (("world", 11), ("periodic", 14), ("none", 8)):
+        cfg = Config(decoder=DecoderConfig(point_input=mode))
+        assert SceneField(cfg).geo_decoder[0].in_features == n_in
+    with pytest.raises(ValueError, match="point_input"):
+        SceneField(Config(decoder=DecoderConfig(point_input="xyz")))
+
+
+def test_point_features():
+    p = torch.tensor([[0.01, 0.02, -0.03], [1.0, 2.0, 3.0]])
+    assert torch.equal(point_features(p, "world", 0.04), p)
+    assert point_features(p, "none", 0.04).shape == (2, 0)
+    per = point_features(p, "periodic", 0.04)
+    a = p * (2 * torch.pi / 0.04)
+    assert torch.allclose(per, torch.cat([a.sin(), a.cos()], dim=1))
+    # translation-invariant by whole voxels
+    assert torch.allclose(point_features(p + 0.04 * 7, "periodic", 0.04), per, atol=1e-4)
 
 
 def test_forward_shapes_ranges_and_free_space(field):

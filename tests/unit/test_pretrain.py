@@ -9,8 +9,9 @@ import torch
 
 from pipeline.recipes import PRETRAIN_RECIPE, load_pretrain_recipe
 from spslam.encoder import PointEncoder, file_sha256, load_encoder, save_encoder, seeded_init_
-from spslam.field import mlp
-from spslam.pretrain import PretrainConfig, _step, make_view, pretrain
+from spslam.field import geometry_decoder
+from spslam.pretrain import PretrainConfig, _step, interpolate_codes, make_view, pretrain
+from spslam.volume import CORNER_OFFSETS, pack_coords, point_voxels
 from spslam.shapes import crop_intrinsics, random_shape, render_depth
 from tests.helpers import assert_one_line_error, run_cli
 
@@ -18,18 +19,36 @@ TINY = PretrainConfig(steps=12, views_per_step=2, width=32, height=24, val_views
                       threads=1, lr=3e-3)
 
 
-def test_views_are_labelled_near_their_points():
+def test_views_are_labelled_in_the_voxels_of_their_points():
     gen = torch.Generator().manual_seed(0)
     views = [make_view(TINY, gen) for _ in range(6)]
     assert sum(v.points.shape[0] > 0 for v in views) >= 4
     for v in views:
         assert v.points.shape == v.normals.shape and v.points.dtype == torch.float32
-        assert v.offsets.shape[:2] == v.targets.shape and v.offsets.shape[1] == 8
-        assert (v.offsets.abs() <= 1).all() and (v.targets.abs() <= 1).all()
+        assert v.queries.shape == (v.targets.shape[0], 3) and (v.targets.abs() <= 1).all()
         if v.points.shape[0]:
             assert torch.allclose(v.normals.norm(dim=-1), torch.ones(v.normals.shape[0]), atol=1e-4)
-            # queries lie within a voxel of an observed corner: most are inside the truncation band
+            vox = torch.unique(pack_coords(point_voxels(v.points, TINY.voxel_size)[0]))
+            assert v.queries.shape[0] == TINY.queries_per_voxel * vox.numel()
+            qv = pack_coords(point_voxels(v.queries, TINY.voxel_size)[0])
+            assert torch.isin(qv, vox).all()  # every query lies in a voxel that holds a point
+            # voxels of surface points: most queries are inside the truncation band
             assert float((v.targets.abs() < 1).float().mean()) > 0.5
+
+
+def test_interpolate_codes_known_values():
+    keys = pack_coords(CORNER_OFFSETS.long() + torch.tensor([2, -1, 0]))
+    order = torch.argsort(keys)
+    keys, codes = keys[order], torch.arange(16.0).reshape(8, 2)[order]
+    vs = 0.04
+    origin = int((CORNER_OFFSETS.abs().sum(1) == 0).nonzero()[0])
+    at = interpolate_codes(keys, codes, (torch.tensor([[2.0, -1.0, 0.0]]) + 1e-6) * vs, vs)
+    assert torch.allclose(at, torch.arange(16.0).reshape(8, 2)[origin:origin + 1], atol=1e-3)
+    centre = interpolate_codes(keys, codes, torch.tensor([[2.5, -0.5, 0.5]]) * vs, vs)
+    assert torch.allclose(centre, torch.arange(16.0).reshape(8, 2).mean(0, keepdim=True))
+    # a query in a voxel with no encoded corner decodes from zero codes
+    far = interpolate_codes(keys, codes, torch.tensor([[20.5, 0.5, 0.5]]) * vs, vs)
+    assert torch.equal(far, torch.zeros(1, 2))
 
 
 def test_render_depth_of_a_known_sphere():
@@ -61,7 +80,7 @@ def test_fixed_batch_is_fitted():
     gen = torch.Generator().manual_seed(5)
     batch = [v for v in (make_view(TINY, gen) for _ in range(4)) if v.points.shape[0]]
     enc = seeded_init_(PointEncoder(), 0)
-    dec = seeded_init_(mlp(11, 64, 2, 1), 1)
+    dec = seeded_init_(geometry_decoder(8, 32, 2, "none"), 1)
     opt = torch.optim.Adam(list(enc.parameters()) + list(dec.parameters()), lr=3e-3)
     losses = [_step(batch, enc, dec, opt, TINY) for _ in range(50)]
     assert losses[-1] < 0.7 * losses[0]
