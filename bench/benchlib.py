@@ -95,6 +95,12 @@ def result_tag(quick: bool, cases: list[str], seeds: list[int], sets: list[str])
     return tag
 
 
+def result_file(base: Path, ext: str) -> Path:
+    """``base`` + ``ext``: the tag's dots (``-mapping.lr_pose0.0005``) are not a suffix to replace
+    (``Path.with_suffix`` would cut the name at the last one)."""
+    return base.with_name(base.name + ext)
+
+
 def bench_main(doc: str, benchmark: str, prefix: str,
                run_case: Callable[[str, dict, list, Path, Path], dict],
                table: Callable[[list[dict]], str]) -> int:
@@ -137,8 +143,8 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     base = args.out / f"{prefix}{stamp}-{platform.node()}{tag}"
     report = {"benchmark": benchmark, "date": stamp, "host": platform.node(),
               "quick": args.quick, "results": rows}
-    base.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
-    base.with_suffix(".md").write_text(table(rows))
+    result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
+    result_file(base, ".md").write_text(table(rows))
     print(table(rows))
     print(f"written to {base}.json / .md")
     return 0

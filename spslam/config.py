@@ -35,7 +35,8 @@ class VolumeConfig:
     case measured here (300-frame 640x480 clean generated scene, shipped encoder weights: ATE
     0.53 cm fusion off against 4.8 cm with 'residual' fusion; fusing re-observed corners moves a
     surface mapping has already fitted, and tracking then follows it). With ground-truth poses
-    fusion gives the better mesh (bench-priors); see the README."""
+    fusion gives the better mesh (bench-priors); see the README. With the pretrained decoder the
+    gap is smaller but remains (noisy 300-frame scene, seed 0: ATE 0.579 cm on, 0.216 cm off)."""
     fusion_mode: str = "residual"
     """What the weighted average updates. 'average' (the paper's equation on the embeddings):
     ``V_g = (V_g W_g + V_m W_m) / (W_g + W_m)``, which also pulls embeddings that mapping has

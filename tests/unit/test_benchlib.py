@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
-from benchlib import _seed_list, result_tag, summarise  # noqa: E402
+from benchlib import _seed_list, result_file, result_tag, summarise  # noqa: E402
 
 
 def test_summarise_means_and_sample_std_over_seeds():
@@ -33,6 +33,13 @@ def test_seed_list():
     for bad in ("", "a,b"):
         with pytest.raises(argparse.ArgumentTypeError):
             _seed_list(bad)
+
+
+def test_result_file_keeps_the_dots_of_the_tag(tmp_path):
+    tag = result_tag(False, ["noisy"], [], ["volume.fusion=true"])
+    base = tmp_path / ("slam-2026-12-14-vm" + tag)
+    assert result_file(base, ".json").name == "slam-2026-12-14-vm-noisy-volume.fusiontrue.json"
+    assert result_file(tmp_path / "priors-2026-12-14", ".md").name == "priors-2026-12-14.md"
 
 
 def test_result_tag_names_every_option():
