@@ -29,7 +29,7 @@ from .volume import CORNER_OFFSETS, pack_coords, point_voxels
 
 __all__ = ["PointEncoder", "EncoderWeightsError", "frame_points", "corner_pairs", "encode_frame",
            "load_encoder", "save_encoder", "sidecar", "file_sha256", "seeded_init_",
-           "SHIPPED_WEIGHTS", "load_prior_decoder", "weights_path"]
+           "SHIPPED_WEIGHTS", "load_prior_decoder"]
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "point_encoder.pt"
 """Where the pretrained point-encoder weights are shipped."""
@@ -252,20 +252,19 @@ def load_encoder(spec: str, seed: int, device: torch.device | str = "cpu", hidde
     """
     enc = seeded_init_(PointEncoder(hidden, embed_dim), seed)
     if spec != "random":
-        path = SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
-        if not path.is_file():
-            raise EncoderWeightsError(path, "point-encoder weights file not found")
-        _check_hash(path, required=spec == "shipped")
+        path = _checked_path(spec)
         enc.load_state_dict(_read_state(path, enc))
     return enc.to(device).eval()
 
 
-def weights_path(spec: str) -> Path | None:
-    """The weights file of an ``encoder.weights`` spec ('shipped', 'random' or a path); None for
-    'random'."""
-    if spec == "random":
-        return None
-    return SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
+def _checked_path(spec: str) -> Path:
+    """The weights file of an ``encoder.weights`` spec ('shipped' or a path), present and
+    matching its sidecar hash (required for the shipped weights)."""
+    path = SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
+    if not path.is_file():
+        raise EncoderWeightsError(path, "point-encoder weights file not found")
+    _check_hash(path, required=spec == "shipped")
+    return path
 
 
 def load_prior_decoder(spec: str, decoder: nn.Module, arch: dict) -> None:
@@ -277,13 +276,10 @@ def load_prior_decoder(spec: str, decoder: nn.Module, arch: dict) -> None:
         EncoderWeightsError: 'random' weights, a file without a decoder (written before the
             decoder was shipped), or a decoder of another architecture.
     """
-    path = weights_path(spec)
-    if path is None:
+    if spec == "random":
         raise EncoderWeightsError("random", "a random encoder has no pretrained decoder "
                                             "(set encoder.init_decoder=false)")
-    if not path.is_file():
-        raise EncoderWeightsError(path, "point-encoder weights file not found")
-    _check_hash(path, required=spec == "shipped")
+    path = _checked_path(spec)
     blob = _load_blob(path)
     saved = blob.get("config", {}).get("decoder") if isinstance(blob, dict) else None
     if not isinstance(blob, dict) or "decoder" not in blob or not isinstance(saved, dict):

@@ -31,7 +31,7 @@ from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .field import geometry_decoder, point_features
 from .shapes import SDF, crop_intrinsics, kinect_noise, look_at, random_shape, render_depth, \
     surface_point
-from .volume import CORNER_OFFSETS, pack_coords, point_voxels, unpack_keys
+from .volume import CORNER_OFFSETS, pack_coords, point_voxels, trilinear_weights, unpack_keys
 
 __all__ = ["PretrainConfig", "PretrainResult", "View", "make_view", "pretrain"]
 
@@ -136,12 +136,9 @@ def interpolate_codes(keys: Tensor, codes: Tensor, points: Tensor, voxel_size: f
     corner keys (K,) (the scene volume's convention; a missing corner counts as a zero code).
     Differentiable w.r.t. the codes."""
     base, frac, _ = point_voxels(points, voxel_size)
-    off = CORNER_OFFSETS.to(base.device)
-    ck = pack_coords(base[:, None, :] + off)  # (M, 8)
+    ck = pack_coords(base[:, None, :] + CORNER_OFFSETS.to(base.device))  # (M, 8)
     idx = torch.searchsorted(keys, ck).clamp_max(keys.numel() - 1)
-    found = keys[idx] == ck
-    f = frac.to(codes.dtype)[:, None, :]
-    w = torch.where(off.bool(), f, 1 - f).prod(-1) * found
+    w = trilinear_weights(frac.to(codes.dtype)) * (keys[idx] == ck)
     return (codes[idx] * w[..., None]).sum(1)
 
 

@@ -57,6 +57,14 @@ def point_voxels(points: Tensor, voxel_size: float) -> tuple[Tensor, Tensor, Ten
     return base.long(), g - base, finite
 
 
+def trilinear_weights(frac: Tensor) -> Tensor:
+    """(M, 8) trilinear weights of a voxel's corners (:data:`CORNER_OFFSETS` order) at the
+    positions ``frac`` (M, 3) inside it."""
+    off = CORNER_OFFSETS.to(frac.device, frac.dtype)
+    f = frac[:, None, :]
+    return (off * f + (1 - off) * (1 - f)).prod(dim=-1)
+
+
 def dilate_keys(keys: Tensor, radius: int) -> Tensor:
     """Sorted unique keys of all corners within ``radius`` (per axis, a cube) of the given ones.
 
@@ -230,9 +238,7 @@ class SparseVolume(nn.Module):
         valid = (pos >= 0) & finite
         idx = torch.nonzero(valid).squeeze(1)
         rows = vox.rows.index_select(0, pos.index_select(0, idx))  # (M, 8)
-        off = CORNER_OFFSETS.to(base.device, frac.dtype)
-        f = frac.index_select(0, idx)[:, None, :]
-        w = (off * f + (1 - off) * (1 - f)).prod(dim=-1)  # (M, 8)
+        w = trilinear_weights(frac.index_select(0, idx))
         return weighted_gather(self.embeddings, rows, w), idx, valid
 
     def _voxel_index(self) -> VoxelIndex:
