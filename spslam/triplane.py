@@ -14,7 +14,9 @@ Conventions:
   zeros and never raise. Implemented with ``grid_sample``'s kernels (bilinear, zero padding,
   ``align_corners=True``) on each plane, in one autograd function (:class:`_PlaneSum`) that
   writes the three planes' gradients into one buffer: differentiable w.r.t. the features and the
-  point coordinates, deterministic on the CPU.
+  point coordinates, deterministic on the CPU. On the CPU the fused kernel of
+  :mod:`spslam.native` computes the same sum (equal to float rounding, tested) in one pass over
+  the points, forward and backward, about 4x faster.
 - **Growth** (:meth:`Triplane.ensure_covers`) replaces ``features`` by a larger parameter; new
   cells are N(0, init_std^2) from the tri-plane's own seeded CPU generator (its state is part of
   the state dict, so a resumed run grows identically). It returns ``old_to_new`` row indices, so an
@@ -25,6 +27,8 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+
+from . import native
 
 __all__ = ["PLANES", "Triplane"]
 
@@ -189,6 +193,8 @@ class Triplane(nn.Module):
         n = points.shape[0]
         if self.features.shape[0] == 0 or n == 0:
             return self.features.new_zeros(n, self.feat_dim)
+        if native.usable(self.features, points):
+            return native.triplane(self.features, points, self.origin, self.size, self.cell)
         size = self._sizes()
         off = self._offsets(size)
         g = points.to(self.features) / self.cell - self.origin.to(self.features)

@@ -21,7 +21,9 @@ Conventions:
   corner is invalid (free space) and gets zeros. Differentiable w.r.t. the embeddings and the
   point coordinates: a block index of the complete voxels (:mod:`spslam.voxel_index`, extended
   after each growth) gives each point its voxel's 8 corner rows, and
-  :func:`spslam.gather.weighted_gather` does the weighted sum (deterministic on the CPU).
+  :func:`spslam.gather.weighted_gather` does the weighted sum (deterministic on the CPU). On the
+  CPU the fused kernels of :mod:`spslam.native` do the search and the interpolation, forward and
+  backward, in one pass each (equal to float rounding, tested).
 - **Memory** grows with the surface: corners, complete voxels and the index's 8^3-voxel blocks
   (those holding a complete voxel) are all stored sparsely.
 """
@@ -31,6 +33,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from . import native
 from .gather import weighted_gather
 from .keys import COORD_LIMIT, CORNER_OFFSETS, pack_coords, unpack_keys
 from .voxel_index import VoxelIndex, complete_voxels
@@ -228,8 +231,14 @@ class SparseVolume(nn.Module):
         Returns:
             feat (M, D) of the valid points, idx (M,) their indices in ``points``, valid (N,).
         """
-        base, frac, finite = point_voxels(points, self.voxel_size)
         vox = self._voxel_index()
+        if len(vox) and points.shape[0] and native.usable(self.embeddings, points):
+            pos = vox.find_points(points, self.voxel_size)
+            idx = torch.nonzero(pos >= 0).squeeze(1)
+            feat = native.trilerp(self.embeddings, points.index_select(0, idx), vox.rows,
+                                  pos.index_select(0, idx), self.voxel_size)
+            return feat, idx, pos >= 0
+        base, frac, finite = point_voxels(points, self.voxel_size)
         if len(vox) == 0 or points.shape[0] == 0:
             valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
             idx = torch.zeros(0, dtype=torch.int64, device=points.device)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from . import native
 from .keys import CORNER_OFFSETS, pack_coords, unpack_keys
 
 __all__ = ["BLOCK", "VoxelIndex", "complete_voxels"]
@@ -93,6 +94,13 @@ class VoxelIndex:
             return torch.full_like(cell, -1)
         slot = self._slots[block_rows * _CELLS + cell].long()
         return torch.where(found, slot, -1)
+
+    def find_points(self, points: Tensor, voxel_size: float) -> Tensor:
+        """Voxel positions (N,) int64 of world points (N, 3) (voxel ``floor(p / voxel_size)``),
+        -1 where it is not complete or the point is not finite: :meth:`find` of
+        :func:`spslam.volume.point_voxels` in one fused pass (:mod:`spslam.native`, CPU only)."""
+        return native.voxel_find(points, voxel_size, self._sorted_blocks, self._sorted_block_rows,
+                                 self._slots)
 
     def sorted(self) -> tuple[Tensor, Tensor]:
         """(keys (V,) sorted, rows (V, 8)) of all voxels."""

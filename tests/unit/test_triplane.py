@@ -4,6 +4,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
+from spslam import native
 from spslam.triplane import PLANES, Triplane
 
 CELL = 0.04
@@ -122,8 +123,14 @@ def _autograd_reference(tp: Triplane, p: torch.Tensor) -> torch.Tensor:
     return out[0, :, :, 0].transpose(0, 1)
 
 
+@pytest.mark.parametrize("fused", [False, True])
 @pytest.mark.parametrize("grad_features", [True, False])
-def test_query_and_gradients_equal_plain_autograd(grad_features):
+def test_query_and_gradients_equal_plain_autograd(grad_features, fused):
+    """The torch path equals grid_sample's autograd bit for bit; the fused CPU kernel equals it
+    to float rounding (its bilinear weights come from the grid coordinates directly, not through
+    grid_sample's normalise / unnormalise round trip)."""
+    if fused and not native.available():
+        pytest.skip("the C kernels could not be compiled here")
     tp = Triplane(CELL, 5, seed=3)
     tp.ensure_covers(*box([-0.3, 0.1, 0.5], [0.4, 0.5, 1.1]))
     tp.features.requires_grad_(grad_features)
@@ -133,16 +140,19 @@ def test_query_and_gradients_equal_plain_autograd(grad_features):
     w = torch.randn(500, 5, generator=g)
     results = []
     for query in (tp.query, lambda x: _autograd_reference(tp, x)):
+        ctx = native.use(fused)
         tp.features.grad, p.grad = None, None
-        out = query(p)
-        (out * w).sum().backward()
+        with ctx:
+            out = query(p)
+            (out * w).sum().backward()
         results.append((out.detach(), p.grad.clone(),
                         None if tp.features.grad is None else tp.features.grad.clone()))
     (out, gp, gf), (ref, gp_ref, gf_ref) = results
-    assert torch.equal(out, ref) and torch.equal(gp, gp_ref)
+    same = (lambda a, b: torch.allclose(a, b, rtol=1e-4, atol=1e-6)) if fused else torch.equal
+    assert same(out, ref) and same(gp, gp_ref)
     assert (gf is None) == (not grad_features) and (gf_ref is None) == (not grad_features)
     if grad_features:
-        assert torch.equal(gf, gf_ref) and gf.abs().sum() > 0
+        assert same(gf, gf_ref) and gf.abs().sum() > 0
 
 def test_state_dict_round_trip_and_rng_continuation():
     a = Triplane(CELL, 4, seed=5)

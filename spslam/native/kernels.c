@@ -1,0 +1,295 @@
+/* Fused CPU kernels of the scene field's two table lookups (see spslam/native/__init__.py).
+ *
+ * Each kernel is written once for a scalar type T and compiled for float and double
+ * (the _f and _d suffixes). Every loop runs over a caller-given range of points or channels, so
+ * the caller can split the work over threads; no kernel reorders a floating-point sum between
+ * calls, so results are the same for any split (the scatter kernels split channels, never
+ * points). Compiled without -ffast-math: IEEE semantics, NaN and inf propagate as in torch.
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define COORD_LIMIT (1LL << 20)
+#define BITS 21
+#define BLOCK_SHIFT 3
+#define BLOCK_MASK 7
+#define CELLS 512
+
+static inline int64_t pack_key(int64_t i, int64_t j, int64_t k) {
+    return ((i + COORD_LIMIT) << (2 * BITS)) | ((j + COORD_LIMIT) << BITS) | (k + COORD_LIMIT);
+}
+
+/* first position of key in sorted[0..n) or -1 */
+static inline int64_t find_sorted(const int64_t *sorted, int64_t n, int64_t key) {
+    int64_t lo = 0, hi = n;
+    while (lo < hi) {
+        int64_t mid = lo + (hi - lo) / 2;
+        if (sorted[mid] < key) lo = mid + 1; else hi = mid;
+    }
+    return (lo < n && sorted[lo] == key) ? lo : -1;
+}
+
+
+/* <a, b> over d values with 8 partial sums combined in a fixed order: SIMD-friendly without
+ * -ffast-math and the same bits for the same inputs */
+#define DEFINE_DOT(T, S)                                                                           \
+static inline T dot_##S(const T *restrict a, const T *restrict b, int64_t d) {                     \
+    T acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};                                                           \
+    int64_t k = 0;                                                                                 \
+    for (; k + 8 <= d; k += 8)                                                                     \
+        for (int j = 0; j < 8; j++) acc[j] += a[k + j] * b[k + j];                                 \
+    for (; k < d; k++) acc[k & 7] += a[k] * b[k];                                                  \
+    return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));      \
+}
+DEFINE_DOT(float, f)
+DEFINE_DOT(double, d)
+
+
+/* prefetch the table rows of point n + PF_AHEAD (and its voxel's row list PF_AHEAD further):
+ * the lookups are latency-bound random reads, and a point's rows are known in advance */
+#define PF_AHEAD 4
+#define RING 8 /* a power of two above PF_AHEAD */
+static inline void prefetch_voxel(const int64_t *vox_rows, const int64_t *vpos, int64_t n,
+                                  int64_t hi, const char *table, int64_t row_bytes) {
+    if (n + 2 * PF_AHEAD < hi) __builtin_prefetch(vox_rows + 8 * vpos[n + 2 * PF_AHEAD]);
+    if (n + PF_AHEAD < hi) {
+        const int64_t *r = vox_rows + 8 * vpos[n + PF_AHEAD];
+        for (int c = 0; c < 8; c++) __builtin_prefetch(table + row_bytes * r[c]);
+    }
+}
+
+#define DEFINE_KERNELS(T, S)                                                                       \
+/* voxel position (in the voxel index) of each point, -1 where the voxel is not complete or        \
+ * the point not finite / out of range */                                                          \
+void voxel_find_##S(const T *pts, int64_t lo, int64_t hi, double voxel_size,                       \
+                    const int64_t *blocks, const int64_t *block_rows, int64_t nblocks,             \
+                    const int32_t *slots, int64_t *out) {                                          \
+    const T vs = (T)voxel_size, lim = (T)(COORD_LIMIT - 2);                                        \
+    for (int64_t n = lo; n < hi; n++) {                                                            \
+        T g[3];                                                                                    \
+        int ok = 1;                                                                                \
+        for (int a = 0; a < 3; a++) {                                                              \
+            g[a] = pts[3 * n + a] / vs;                                                            \
+            if (!isfinite(g[a]) || !(fabs(g[a]) < lim)) ok = 0;                                    \
+        }                                                                                          \
+        out[n] = -1;                                                                               \
+        if (!ok || nblocks == 0) continue;                                                         \
+        int64_t b[3];                                                                              \
+        for (int a = 0; a < 3; a++) b[a] = (int64_t)floor(g[a]);                                   \
+        int64_t key = pack_key(b[0] >> BLOCK_SHIFT, b[1] >> BLOCK_SHIFT, b[2] >> BLOCK_SHIFT);     \
+        int64_t pos = find_sorted(blocks, nblocks, key);                                           \
+        if (pos < 0) continue;                                                                     \
+        int64_t cell = ((b[0] & BLOCK_MASK) * 8 + (b[1] & BLOCK_MASK)) * 8 + (b[2] & BLOCK_MASK);  \
+        out[n] = (int64_t)slots[block_rows[pos] * CELLS + cell];                                   \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+/* trilinear weights w[8] (corner order a*4 + b*2 + c) and their derivatives dw[8][3] */           \
+static inline void trilinear_##S(const T *p, T vs, T *w, T (*dw)[3]) {                             \
+    T f[3];                                                                                        \
+    for (int a = 0; a < 3; a++) {                                                                  \
+        T g = p[a] / vs;                                                                           \
+        f[a] = g - floor(g);                                                                       \
+    }                                                                                              \
+    for (int c = 0; c < 8; c++) {                                                                  \
+        T u[3], du[3];                                                                             \
+        for (int a = 0; a < 3; a++) {                                                              \
+            int bit = (c >> (2 - a)) & 1;                                                          \
+            u[a] = bit ? f[a] : (T)1 - f[a];                                                       \
+            du[a] = bit ? (T)1 : (T)-1;                                                            \
+        }                                                                                          \
+        w[c] = u[0] * u[1] * u[2];                                                                 \
+        if (dw) {                                                                                  \
+            dw[c][0] = du[0] * u[1] * u[2];                                                        \
+            dw[c][1] = u[0] * du[1] * u[2];                                                        \
+            dw[c][2] = u[0] * u[1] * du[2];                                                        \
+        }                                                                                          \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+/* out[n] = sum_c w_c(p_n) table[rows[vpos[n], c]] */                                              \
+void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const int64_t *vpos,      \
+                     double voxel_size, const T *pts, int64_t lo, int64_t hi, T *restrict out) {   \
+    const T vs = (T)voxel_size;                                                                    \
+    for (int64_t n = lo; n < hi; n++) {                                                            \
+        T w[8];                                                                                    \
+        trilinear_##S(pts + 3 * n, vs, w, 0);                                                      \
+        const int64_t *r = vox_rows + 8 * vpos[n];                                                 \
+        prefetch_voxel(vox_rows, vpos, n, hi, (const char *)table, d * (int64_t)sizeof(T));        \
+        T *o = out + d * n;                                                                        \
+        for (int64_t k = 0; k < d; k++) o[k] = 0;                                                  \
+        for (int c = 0; c < 8; c++) {                                                              \
+            const T *t = table + d * r[c];                                                         \
+            for (int64_t k = 0; k < d; k++) o[k] += w[c] * t[k];                                   \
+        }                                                                                          \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+/* gradient w.r.t. the points: g_pts[n] = sum_c <grad[n], table[row_c]> dw_c / voxel_size */       \
+void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,                       \
+                         const int64_t *vpos, double voxel_size, const T *pts, int64_t lo,         \
+                         int64_t hi, const T *grad, T *g_pts) {                                    \
+    const T vs = (T)voxel_size;                                                                    \
+    for (int64_t n = lo; n < hi; n++) {                                                            \
+        T w[8], dw[8][3], acc[3] = {0, 0, 0};                                                      \
+        trilinear_##S(pts + 3 * n, vs, w, dw);                                                     \
+        const int64_t *r = vox_rows + 8 * vpos[n];                                                 \
+        prefetch_voxel(vox_rows, vpos, n, hi, (const char *)table, d * (int64_t)sizeof(T));        \
+        const T *g = grad + d * n;                                                                 \
+        for (int c = 0; c < 8; c++) {                                                              \
+            const T *t = table + d * r[c];                                                         \
+            T s = dot_##S(g, t, d);                                                                \
+            for (int a = 0; a < 3; a++) acc[a] += s * dw[c][a];                                    \
+        }                                                                                          \
+        for (int a = 0; a < 3; a++) g_pts[3 * n + a] = acc[a] / vs;                                \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+/* g_table[row_c, k0:k1] += w_c(p_n) grad[n, k0:k1] for every point n in order */                  \
+void trilerp_bwd_table_##S(int64_t d, const int64_t *vox_rows, const int64_t *vpos,                \
+                           double voxel_size, const T *pts, int64_t m, const T *restrict grad,     \
+                           int64_t k0, int64_t k1, T *restrict g_table) {                          \
+    const T vs = (T)voxel_size;                                                                    \
+    for (int64_t n = 0; n < m; n++) {                                                              \
+        T w[8];                                                                                    \
+        trilinear_##S(pts + 3 * n, vs, w, 0);                                                      \
+        const int64_t *r = vox_rows + 8 * vpos[n];                                                 \
+        prefetch_voxel(vox_rows, vpos, n, m, (const char *)g_table, d * (int64_t)sizeof(T));       \
+        const T *g = grad + d * n;                                                                 \
+        for (int c = 0; c < 8; c++) {                                                              \
+            T *t = g_table + d * r[c];                                                             \
+            for (int64_t k = k0; k < k1; k++) t[k] += w[c] * g[k];                                 \
+        }                                                                                          \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+/* the 12 tri-plane vertices of a point (4 per plane xy | xz | yz): rows (-1 outside the box),     \
+ * bilinear weights, and the weights' derivatives w.r.t. the plane's two grid coordinates */       \
+static inline void plane_corners_##S(const T *p, T cell, const int64_t *origin,                    \
+                                     const int64_t *size, int64_t *rows, T *w, T (*dw)[2],         \
+                                     int *ax) {                                                    \
+    static const int A[3] = {0, 0, 1}, B[3] = {1, 2, 2};                                           \
+    T g[3];                                                                                        \
+    const T top = (T)((size[0] > size[1] ? (size[0] > size[2] ? size[0] : size[2])                 \
+                                         : (size[1] > size[2] ? size[1] : size[2])) + 1);          \
+    int finite = 1;                                                                                \
+    for (int a = 0; a < 3; a++) {                                                                  \
+        g[a] = p[a] / cell - (T)origin[a];                                                         \
+        finite &= isfinite(g[a]) != 0;                                                             \
+    }                                                                                              \
+    for (int a = 0; a < 3; a++) { /* a non-finite point goes outside the box on every axis */      \
+        if (!finite || g[a] < (T)-2) g[a] = (T)-2;                                                 \
+        if (g[a] > top) g[a] = top;                                                                \
+    }                                                                                              \
+    int64_t off = 0;                                                                               \
+    for (int q = 0; q < 3; q++) {                                                                  \
+        int a = A[q], b = B[q];                                                                    \
+        T fa0 = floor(g[a]), fb0 = floor(g[b]);                                                    \
+        T fa = g[a] - fa0, fb = g[b] - fb0;                                                        \
+        int64_t i0 = (int64_t)fa0, j0 = (int64_t)fb0;                                              \
+        for (int c = 0; c < 4; c++) {                                                              \
+            int di = c >> 1, dj = c & 1;                                                           \
+            int64_t i = i0 + di, j = j0 + dj;                                                      \
+            int in = i >= 0 && i < size[a] && j >= 0 && j < size[b];                               \
+            T ua = di ? fa : (T)1 - fa, ub = dj ? fb : (T)1 - fb;                                  \
+            int k = 4 * q + c;                                                                     \
+            rows[k] = in ? off + i * size[b] + j : -1;                                             \
+            w[k] = in ? ua * ub : (T)0;                                                            \
+            if (dw) {                                                                              \
+                dw[k][0] = in ? (di ? ub : -ub) : (T)0;                                            \
+                dw[k][1] = in ? (dj ? ua : -ua) : (T)0;                                            \
+            }                                                                                      \
+        }                                                                                          \
+        if (ax) { ax[2 * q] = a; ax[2 * q + 1] = b; }                                              \
+        off += size[a] * size[b];                                                                  \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+typedef struct {                                                                                   \
+    int64_t rows[12];                                                                              \
+    T w[12], dw[12][2];                                                                            \
+    int ax[6];                                                                                     \
+} corners_##S;                                                                                     \
+                                                                                                   \
+/* the corners of point n into ring slot n % RING, their rows prefetched (see PF_AHEAD) */         \
+static inline void plane_stage_##S(corners_##S *ring, int64_t n, int64_t hi, const T *pts,         \
+                                   T ce, const int64_t *origin, const int64_t *size,               \
+                                   const char *table, int64_t row_bytes, int grads) {              \
+    if (n >= hi) return;                                                                           \
+    corners_##S *c = ring + n % RING;                                                              \
+    plane_corners_##S(pts + 3 * n, ce, origin, size, c->rows, c->w, grads ? c->dw : 0,             \
+                      c->ax);                                                                      \
+    for (int k = 0; k < 12; k++)                                                                   \
+        if (c->rows[k] >= 0) __builtin_prefetch(table + row_bytes * c->rows[k]);                   \
+}                                                                                                  \
+                                                                                                   \
+void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int64_t *size,        \
+                      double cell, const T *pts, int64_t lo, int64_t hi, T *restrict out) {        \
+    const T ce = (T)cell;                                                                          \
+    corners_##S ring[RING];                                                                        \
+    const int64_t rb = d * (int64_t)sizeof(T);                                                     \
+    for (int64_t n = lo; n < lo + PF_AHEAD; n++)                                                   \
+        plane_stage_##S(ring, n, hi, pts, ce, origin, size, (const char *)feat, rb, 0);            \
+    for (int64_t n = lo; n < hi; n++) {                                                            \
+        plane_stage_##S(ring, n + PF_AHEAD, hi, pts, ce, origin, size, (const char *)feat, rb,     \
+                        0);                                                                        \
+        const corners_##S *c = ring + n % RING;                                                    \
+        T *o = out + d * n;                                                                        \
+        for (int64_t k = 0; k < d; k++) o[k] = 0;                                                  \
+        for (int q = 0; q < 12; q++) {                                                             \
+            if (c->rows[q] < 0) continue;                                                          \
+            const T *t = feat + d * c->rows[q];                                                    \
+            const T wq = c->w[q];                                                                  \
+            for (int64_t k = 0; k < d; k++) o[k] += wq * t[k];                                     \
+        }                                                                                          \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,                         \
+                          const int64_t *size, double cell, const T *pts, int64_t lo,              \
+                          int64_t hi, const T *grad, T *g_pts) {                                   \
+    const T ce = (T)cell;                                                                          \
+    corners_##S ring[RING];                                                                        \
+    const int64_t rb = d * (int64_t)sizeof(T);                                                     \
+    for (int64_t n = lo; n < lo + PF_AHEAD; n++)                                                   \
+        plane_stage_##S(ring, n, hi, pts, ce, origin, size, (const char *)feat, rb, 1);            \
+    for (int64_t n = lo; n < hi; n++) {                                                            \
+        plane_stage_##S(ring, n + PF_AHEAD, hi, pts, ce, origin, size, (const char *)feat, rb,     \
+                        1);                                                                        \
+        const corners_##S *c = ring + n % RING;                                                    \
+        const T *g = grad + d * n;                                                                 \
+        T acc[3] = {0, 0, 0};                                                                      \
+        for (int q = 0; q < 12; q++) {                                                             \
+            if (c->rows[q] < 0) continue;                                                          \
+            T s = dot_##S(g, feat + d * c->rows[q], d);                                            \
+            acc[c->ax[2 * (q / 4)]] += s * c->dw[q][0];                                            \
+            acc[c->ax[2 * (q / 4) + 1]] += s * c->dw[q][1];                                        \
+        }                                                                                          \
+        for (int a = 0; a < 3; a++) g_pts[3 * n + a] = acc[a] / ce;                                \
+    }                                                                                              \
+}                                                                                                  \
+                                                                                                   \
+void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *size,                 \
+                           double cell, const T *pts, int64_t m, const T *restrict grad,           \
+                           int64_t k0, int64_t k1, T *restrict g_feat) {                           \
+    const T ce = (T)cell;                                                                          \
+    corners_##S ring[RING];                                                                        \
+    const int64_t rb = d * (int64_t)sizeof(T);                                                     \
+    for (int64_t n = 0; n < PF_AHEAD; n++)                                                         \
+        plane_stage_##S(ring, n, m, pts, ce, origin, size, (const char *)g_feat, rb, 0);           \
+    for (int64_t n = 0; n < m; n++) {                                                              \
+        plane_stage_##S(ring, n + PF_AHEAD, m, pts, ce, origin, size, (const char *)g_feat,        \
+                        rb, 0);                                                                    \
+        const corners_##S *c = ring + n % RING;                                                    \
+        const T *g = grad + d * n;                                                                 \
+        for (int q = 0; q < 12; q++) {                                                             \
+            if (c->rows[q] < 0) continue;                                                          \
+            T *t = g_feat + d * c->rows[q];                                                        \
+            const T wq = c->w[q];                                                                  \
+            for (int64_t k = k0; k < k1; k++) t[k] += wq * g[k];                                   \
+        }                                                                                          \
+    }                                                                                              \
+}
+
+DEFINE_KERNELS(float, f)
+DEFINE_KERNELS(double, d)

@@ -1,0 +1,163 @@
+"""The fused CPU kernels (spslam.native) against the torch code they replace: values and
+gradients to float rounding, float64 gradchecks, the same bits for any thread split, and the
+build cache."""
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+from spslam import native
+from spslam.volume import SparseVolume, dilate_keys, pack_coords
+from spslam.triplane import Triplane
+
+pytestmark = pytest.mark.skipif(not native.available(),
+                                reason="the C kernels could not be compiled here")
+
+
+def _volume(dtype=torch.float32) -> SparseVolume:
+    """A volume with a band of corners around a tilted plane, random embeddings."""
+    g = torch.Generator().manual_seed(0)
+    vol = SparseVolume(0.04, 8, dtype=dtype)
+    xy = torch.stack(torch.meshgrid(torch.arange(-6, 6), torch.arange(-5, 7), indexing="ij"),
+                     -1).reshape(-1, 2)
+    ijk = torch.cat([xy, (xy[:, :1] // 3) + 10], dim=1)
+    vol.allocate(dilate_keys(pack_coords(ijk), 1))
+    with torch.no_grad():
+        vol.embeddings.copy_(torch.randn(vol.embeddings.shape, generator=g, dtype=dtype))
+    return vol
+
+
+def _points(n: int, dtype=torch.float32) -> torch.Tensor:
+    """Points around the volume's band, most of them inside, a few not finite or far away."""
+    g = torch.Generator().manual_seed(1)
+    p = torch.rand(n, 3, generator=g, dtype=dtype) * torch.tensor([0.5, 0.5, 0.12], dtype=dtype)
+    p = p + torch.tensor([-0.25, -0.22, 0.34], dtype=dtype)
+    p[0] = float("nan")
+    p[1, 2] = float("inf")
+    p[2] = 1e9
+    p[3] = -1e9
+    p[4] = torch.tensor([-0.04, -0.04, 0.4], dtype=dtype)  # on a voxel face: floor exact
+    return p
+
+
+def _query(vol: SparseVolume, p: torch.Tensor, fused: bool):
+    p = p.clone().requires_grad_(True)
+    vol.embeddings.grad = None
+    with native.use(fused):
+        feat, idx, valid = vol.query_valid(p)
+        w = torch.arange(feat.numel(), dtype=feat.dtype).reshape(feat.shape).sin()
+        (feat * w).sum().backward()
+    return feat.detach(), idx, valid, p.grad, vol.embeddings.grad.clone()
+
+
+def test_voxel_find_equals_the_block_index():
+    vol = _volume()
+    p = _points(5000)
+    with native.use(False):
+        _, idx_ref, valid_ref = vol.query_valid(p)
+    pos = vol._voxel_index().find_points(p, vol.voxel_size)
+    assert torch.equal(pos >= 0, valid_ref)
+    assert valid_ref.any() and not valid_ref.all()
+    assert (pos[:4] == -1).all()  # not finite, far away
+
+
+def test_volume_query_and_gradients_equal_the_torch_path():
+    vol = _volume()
+    p = _points(5000)
+    feat, idx, valid, gp, ge = _query(vol, p, True)
+    feat_r, idx_r, valid_r, gp_r, ge_r = _query(vol, p, False)
+    assert torch.equal(idx, idx_r) and torch.equal(valid, valid_r)
+    assert torch.allclose(feat, feat_r, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(gp, gp_r, rtol=1e-4, atol=1e-4)
+    assert torch.allclose(ge, ge_r, rtol=1e-5, atol=1e-6)
+    assert ge.abs().sum() > 0 and gp[idx].abs().sum() > 0
+    assert (gp[~valid] == 0).all()
+
+
+def test_volume_gradcheck_float64():
+    vol = _volume(torch.float64)
+    p = _points(40, torch.float64)[5:]  # finite points; gradcheck perturbs them by 1e-6
+    with native.use(True):
+        _, idx, _ = vol.query_valid(p)
+        p = p[idx[:12]].detach().requires_grad_(True)
+        emb = vol.embeddings.detach().clone().requires_grad_(True)
+        vox = vol._voxel_index()
+        pos = vox.find_points(p, vol.voxel_size)
+
+        def f(e, x):
+            return native.trilerp(e, x, vox.rows, pos, vol.voxel_size)
+
+        assert gradcheck(f, (emb, p))
+
+
+def _triplane(dtype=torch.float32) -> Triplane:
+    tp = Triplane(0.04, 6, init_std=1.0, seed=2, dtype=dtype)
+    tp.ensure_covers(torch.tensor([-0.2, 0.0, 0.3]), torch.tensor([0.3, 0.2, 0.7]))
+    return tp
+
+
+def test_triplane_gradcheck_float64():
+    tp = _triplane(torch.float64)
+    g = torch.Generator().manual_seed(3)
+    p = (torch.rand(10, 3, generator=g, dtype=torch.float64) * 0.5
+         + torch.tensor([-0.25, -0.05, 0.25], dtype=torch.float64))  # some outside the box
+    p.requires_grad_(True)
+    feats = tp.features.detach().clone().requires_grad_(True)
+
+    def f(x, pts):
+        return native.triplane(x, pts, tp.origin, tp.size, tp.cell)
+
+    assert gradcheck(f, (feats, p))
+
+
+def test_non_finite_points_get_zero_features():
+    tp = _triplane()
+    p = torch.tensor([[0.0, float("nan"), 0.5], [float("inf"), 0.1, 0.5], [0.05, 0.1, 0.5]])
+    with native.use(True):
+        out = tp.query(p)
+    with native.use(False):
+        ref = tp.query(p)
+    assert (out[:2] == 0).all() and (ref[:2] == 0).all()
+    assert torch.allclose(out, ref, rtol=1e-5, atol=1e-6) and out[2].abs().sum() > 0
+
+
+def test_same_bits_for_any_thread_split(monkeypatch):
+    vol, tp = _volume(), _triplane()
+    p = _points(20000)
+    runs = []
+    for threads, split in ((1, 10**9), (2, 1000), (3, 700)):
+        monkeypatch.setattr(native, "_MIN_SPLIT", split)
+        old = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            q = p.clone().requires_grad_(True)
+            vol.embeddings.grad, tp.features.grad = None, None
+            with native.use(True):
+                feat, idx, _ = vol.query_valid(q)
+                col = tp.query(q)
+                (feat.sum() + (col * col).sum()).backward()
+            runs.append((feat.detach(), col.detach(), q.grad, vol.embeddings.grad.clone(),
+                         tp.features.grad.clone()))
+        finally:
+            torch.set_num_threads(old)
+    for other in runs[1:]:
+        assert all(torch.equal(a, b) for a, b in zip(runs[0], other))
+
+
+def test_usable_only_for_cpu_float_tensors():
+    x = torch.zeros(2, 3)
+    assert native.usable(x, x)
+    assert not native.usable(x.long(), x.long())
+    assert not native.usable(x, x.double())
+    with native.use(False):
+        assert not native.usable(x, x)
+
+
+def test_build_is_cached_by_source(tmp_path, monkeypatch):
+    monkeypatch.setenv("SPSLAM_NATIVE_DIR", str(tmp_path))
+    src = native._SOURCE.read_bytes()
+    lib = native._build(src)
+    assert lib.is_file() and lib.parent == tmp_path
+    mtime = lib.stat().st_mtime_ns
+    assert native._build(src) == lib and lib.stat().st_mtime_ns == mtime
+    assert [f.name for f in tmp_path.iterdir()] == [lib.name]  # no temporary left behind
