@@ -148,7 +148,7 @@ def load_batch(path: str | Path) -> BatchSpec:
         data = yaml.safe_load(path.read_text())
     except FileNotFoundError:
         raise _fail(path, "no such batch file") from None
-    except (OSError, yaml.YAMLError) as e:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise _fail(path, f"cannot parse batch file ({str(e).splitlines()[0]})") from None
     _check_keys(path, "the batch file", data, TOP_KEYS)
     opts = _check_keys(path, "options", data.get("options") or {}, OPTION_KEYS)

@@ -32,7 +32,7 @@ def recipe_path(name_or_path: str) -> Path:
 def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as e:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise RecipeError(f"{path}: cannot parse recipe ({str(e).splitlines()[0]})") from None
     if data is None:
         return {}
@@ -72,10 +72,15 @@ def parse_overrides(overrides: list[str] | tuple[str, ...]) -> dict:
             value = yaml.safe_load(raw) if raw != "" else ""
         except yaml.YAMLError:
             value = raw
-        node = out
         parts = key.strip().split(".")
-        for part in parts[:-1]:
+        if not all(parts):
+            raise RecipeError(f"--set {item}: '{key}' is not a config key")
+        node = out
+        for i, part in enumerate(parts[:-1]):
             node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                section = ".".join(parts[:i + 1])
+                raise RecipeError(f"--set {item}: '{section}' was set to a value, not a section")
         node[parts[-1]] = value
     return out
 

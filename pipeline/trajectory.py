@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InputError
+from pipeline.sources.common import read_text
 
 
 def write_tum(path: Path, timestamps, poses: np.ndarray) -> None:
@@ -28,7 +29,7 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise InputError(path, "no such trajectory file")
     ts, rows = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

@@ -4,6 +4,10 @@ Every hyper-parameter lives in a frozen dataclass with a docstring per field. Th
 paper's (SP-SLAM, Hong et al.; see DESIGN.md section 4). Recipes (YAML) override them; an unknown key
 is an error, so a typo never silently falls back to a default.
 
+Every field carries its valid values: a ``Literal`` type lists the choices of a string field, and a
+numeric field is ``Annotated`` with its :class:`Range`. ``from_dict`` checks them all while it builds
+the config, so a bad value fails before any work starts, naming the key and the allowed values.
+
 ``from_dict`` builds a :class:`Config` from nested plain data; ``to_dict`` is its inverse, so the
 resolved config can be saved and reloaded exactly.
 """
@@ -13,20 +17,53 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any, Literal
 
 
 class ConfigError(ValueError):
-    """A recipe or override names an unknown key or gives a value of the wrong type."""
+    """A recipe or override names an unknown key or gives a value of the wrong type or range."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The valid values of a numeric field: ``lo <= v`` (``lo < v`` when ``open_lo``), ``v <= hi``
+    (None: unbounded), and none of ``exclude``."""
+
+    lo: float | None = None
+    hi: float | None = None
+    open_lo: bool = False
+    exclude: tuple = ()
+
+    def allows(self, v: float) -> bool:
+        if self.lo is not None and (v <= self.lo if self.open_lo else v < self.lo):
+            return False
+        return (self.hi is None or v <= self.hi) and v not in self.exclude
+
+    def describe(self) -> str:
+        """E.g. '> 0', '>= 0 and not 1', 'in [-1, 1]'."""
+        if self.lo is not None and self.hi is not None:
+            text = f"in [{self.lo:g}, {self.hi:g}]"
+        elif self.lo is not None:
+            text = f"{'>' if self.open_lo else '>='} {self.lo:g}"
+        else:
+            text = f"<= {self.hi:g}"
+        return text + "".join(f" and not {x:g}" for x in self.exclude)
+
+
+Pos = Annotated[float, Range(0.0, open_lo=True)]
+NonNeg = Annotated[float, Range(0.0)]
+Fraction = Annotated[float, Range(0.0, 1.0)]
+PosInt = Annotated[int, Range(1)]
+NonNegInt = Annotated[int, Range(0)]
 
 
 @dataclass(frozen=True)
 class VolumeConfig:
-    voxel_size: float = 0.04
+    voxel_size: Pos = 0.04
     """Edge of a sparse voxel in metres."""
-    truncation: float = 0.08
+    truncation: Pos = 0.08
     """Truncation distance tr in metres; also the allocation band around observed surfaces."""
-    embed_dim: int = 8
+    embed_dim: PosInt = 8
     """Dimension of the embedding stored at each voxel corner."""
     fusion: bool = False
     """Fuse new encoded voxels into the global volume by weighted averaging (the paper: True).
@@ -37,18 +74,18 @@ class VolumeConfig:
     surface mapping has already fitted, and tracking then follows it). With ground-truth poses
     fusion gives the better mesh (bench-priors); see the README. With the pretrained decoder the
     gap is smaller but remains (noisy 300-frame scene, seed 0: ATE 0.579 cm on, 0.216 cm off)."""
-    fusion_mode: str = "residual"
+    fusion_mode: Literal["average", "residual"] = "residual"
     """What the weighted average updates. 'average' (the paper's equation on the embeddings):
     ``V_g = (V_g W_g + V_m W_m) / (W_g + W_m)``, which also pulls embeddings that mapping has
     optimised back towards the new frame's raw codes. 'residual': the same average of the encoded
     codes (the prior), with the embeddings moved by the prior's change, so what mapping learned
     on top of the prior is kept. With the shipped encoder weights, on the 60-frame 320x240 clean
     generated scene: ATE 1.20 cm ('average'), 0.49 cm ('residual'), 0.21 cm (fusion off)."""
-    max_depth: float = 10.0
+    max_depth: Pos = 10.0
     """Depth readings beyond this (metres) are ignored when encoding and sampling."""
-    min_depth: float = 0.1
+    min_depth: NonNeg = 0.1
     """Depth readings below this (metres) are treated as invalid."""
-    band_voxels: int = 3
+    band_voxels: NonNegInt = 3
     """Allocation dilation, in voxels per axis, around the corners that encoded points reach. A ray
     sample within tr of the observed depth D lies within tr * |d| of the observed point (|d| the
     ray direction's length with camera z = 1, up to about 1.5 at wide-angle image corners), so
@@ -57,27 +94,27 @@ class VolumeConfig:
 
 @dataclass(frozen=True)
 class EncoderConfig:
-    hidden: int = 64
+    hidden: PosInt = 64
     """Width of the point encoder's hidden layers (3 FC layers: 6 -> 64 -> 64 -> 64 -> 8)."""
     weights: str = "shipped"
     """'shipped' for the package's pretrained weights (spslam/weights/point_encoder.pt, checked
     against the sha256 in point_encoder.json), 'random' for a seeded random encoder, or a path to
     a weights file written by ``spslam-pipeline pretrain-encoder``."""
-    init: str = "encoder"
+    init: Literal["encoder", "normal"] = "encoder"
     """How new voxel-corner embeddings start: 'encoder' (the paper: encoded scene priors, fused)
     or 'normal' (the ablation: every allocated corner gets a seeded N(0, init_std) embedding and
     nothing is encoded or fused)."""
-    init_std: float = 0.01
+    init_std: NonNeg = 0.01
     """Standard deviation of the 'normal' embedding init."""
     init_decoder: bool = True
     """With ``init: encoder``, start the geometry decoder from the decoder pretrained with the
     encoder (stored in the weights file; its architecture must match ``decoder.*``), so the
     encoded codes are decoded right from the first frame. False: a seeded random decoder."""
-    full_weight_points: int = 32
+    full_weight_points: PosInt = 32
     """A corner's frame weight is min(n / full_weight_points, 1), with n the points pooled there."""
-    normal_radius_px: int = 2
+    normal_radius_px: PosInt = 2
     """Pixel offset used to estimate normals from the depth image by finite differences."""
-    pixel_stride: int = 2
+    pixel_stride: PosInt = 2
     """Encode every pixel_stride-th pixel per image axis (normals still use the full image).
     1 encodes every pixel (measured: about 0.7 s per 640x480 frame on 2 CPU cores, 0.2 s at 2,
     the largest per-frame cost at 1); at 2 a 4 cm voxel face at 3 m still holds ~40 points. The
@@ -86,23 +123,23 @@ class EncoderConfig:
 
 @dataclass(frozen=True)
 class TriplaneConfig:
-    cell: float = 0.04
+    cell: Pos = 0.04
     """Cell size of the colour feature planes in metres."""
-    feat_dim: int = 32
+    feat_dim: PosInt = 32
     """Channels of each colour feature plane."""
-    grow_margin: float = 0.5
+    grow_margin: NonNeg = 0.5
     """Extra extent (metres) added on each side when the planes grow to cover new surface."""
-    init_std: float = 0.01
+    init_std: NonNeg = 0.01
     """Standard deviation of the normal init of new tri-plane cells."""
 
 
 @dataclass(frozen=True)
 class DecoderConfig:
-    hidden: int = 32
+    hidden: PosInt = 32
     """Hidden width of the geometry and colour decoders (2 layers each)."""
-    layers: int = 2
+    layers: PosInt = 2
     """Number of hidden layers of each decoder."""
-    point_input: str = "none"
+    point_input: Literal["none", "world", "periodic"] = "none"
     """What of the point the geometry decoder sees beside its interpolated embedding (the
     paper's F(p, TriLerp(p, V_g)) leaves it open): 'none' (default: the embedding alone, so the
     decoder is translation-invariant and the one pretrained with the encoder fits it), 'world'
@@ -113,28 +150,28 @@ class DecoderConfig:
 
 @dataclass(frozen=True)
 class RenderConfig:
-    n_uniform: int = 32
+    n_uniform: PosInt = 32
     """Nc: samples uniformly spread in [near_factor * D, far_factor * D]."""
-    n_surface: int = 11
+    n_surface: PosInt = 11
     """Nf: samples within truncation of the observed depth D."""
-    near_factor: float = 0.2
+    near_factor: Pos = 0.2
     """n1: start of the uniform interval as a fraction of the depth."""
-    far_factor: float = 1.02
+    far_factor: Pos = 1.02
     """n2: end of the uniform interval as a fraction of the depth."""
-    color_min_weight: float = 1e-4
+    color_min_weight: NonNeg = 1e-4
     """Samples with a compositing weight at or below this skip the colour decoder (their
     contribution to the rendered colour is negligible); 0 decodes every sample."""
 
 
 @dataclass(frozen=True)
 class LossConfig:
-    rgb: float = 10.0
+    rgb: NonNeg = 10.0
     """lambda_rgb."""
-    depth: float = 0.1
+    depth: NonNeg = 0.1
     """lambda_depth."""
-    sdf: float = 1000.0
+    sdf: NonNeg = 1000.0
     """lambda_sdf."""
-    free_space: float = 20.0
+    free_space: NonNeg = 20.0
     """lambda_fs."""
 
 
@@ -142,17 +179,17 @@ class LossConfig:
 class TrackingConfig:
     enabled: bool = True
     """False uses the ground-truth poses (mapping-only runs and ablations)."""
-    pixels: int = 1024
+    pixels: PosInt = 1024
     """Mt: pixels sampled per tracking iteration."""
-    iters: int = 6
+    iters: NonNegInt = 6
     """It: tracking iterations per frame."""
-    iters_no_velocity: int = 0
+    iters_no_velocity: NonNegInt = 0
     """Iterations for a frame tracked without a velocity prediction (frame 1, or every frame when
     const_velocity is off, whichever is larger with ``iters``): it starts from the previous pose,
     and Adam's steps of about lr per iteration need more of them to cover a whole frame's motion."""
-    lr_rot: float = 0.001
+    lr_rot: NonNeg = 0.001
     """Adam learning rate of the rotation quaternion."""
-    lr_trans: float = 0.002
+    lr_trans: NonNeg = 0.002
     """Adam learning rate of the translation."""
     const_velocity: bool = True
     """Start each frame from a constant-velocity prediction."""
@@ -166,163 +203,163 @@ class TrackingConfig:
 
 @dataclass(frozen=True)
 class PixelDBConfig:
-    per_frame: int = 15000
+    per_frame: PosInt = 15000
     """Mk: pixels of every frame kept in the runtime pixel database."""
 
 
 @dataclass(frozen=True)
 class MappingConfig:
-    every: int = 5
+    every: PosInt = 5
     """Map every this many frames."""
-    pixels: int = 2048
+    pixels: PosInt = 2048
     """Mp: rays per mapping iteration, spread over the selected frames."""
-    iters: int = 20
+    iters: NonNegInt = 20
     """Im: mapping iterations per mapping step."""
-    iters_first: int = 300
+    iters_first: NonNegInt = 300
     """Mapping iterations on the first frame, when the decoders are still untrained (at 100 the
     first map's loss was still 0.39 on the 640x480 generated scene; at 300, 0.016)."""
-    holdout_every: int = 0
+    holdout_every: Annotated[int, Range(0, exclude=(1,))] = 0
     """0: every frame feeds the map. k > 0: frames with (index + 1) % k == 0 are tracked but
     neither fused into the volume nor stored in the pixel database, so they never enter mapping
     (set eval.heldout_every to the same k to measure rendering on unseen views)."""
-    n_recent: int = 20
+    n_recent: NonNegInt = 20
     """Most recent frames always selected."""
-    n_covisible: int = 90
+    n_covisible: NonNegInt = 90
     """Frames drawn among those co-visible with the current frame."""
-    n_random: int = 90
+    n_random: NonNegInt = 90
     """Frames drawn among all earlier frames."""
-    covis_threshold: float = 0.10
+    covis_threshold: Fraction = 0.10
     """A frame is co-visible when more than this fraction of its sampled points land in the current
     frame."""
-    covis_samples: int = 256
+    covis_samples: PosInt = 256
     """Pixels per frame projected to estimate co-visibility."""
-    lr_embed: float = 0.004
+    lr_embed: NonNeg = 0.004
     """Learning rate of the voxel embeddings."""
-    lr_plane: float = 0.004
+    lr_plane: NonNeg = 0.004
     """Learning rate of the tri-planes."""
-    lr_decoder: float = 0.001
+    lr_decoder: NonNeg = 0.001
     """Learning rate of both decoders."""
-    lr_pose: float = 0.001
+    lr_pose: NonNeg = 0.001
     """Learning rate of the selected frames' poses."""
     optimize_poses: bool = True
     """Optimise the selected frames' poses with the map (the paper). False keeps tracked poses."""
-    strategy: str = "pixeldb"
+    strategy: Literal["pixeldb", "keyframe"] = "pixeldb"
     """'pixeldb' (the paper's) or 'keyframe' (the KF-strategy ablation)."""
-    keyframe_every: int = 4
+    keyframe_every: PosInt = 4
     """KF strategy: a keyframe every this many frames."""
-    kf_covisible: int = 18
+    kf_covisible: NonNegInt = 18
     """KF strategy: co-visible keyframes per mapping step."""
-    kf_recent: int = 2
+    kf_recent: NonNegInt = 2
     """KF strategy: most recent keyframes per mapping step."""
 
 
 @dataclass(frozen=True)
 class SlamConfig:
-    checkpoint_every: int = 50
+    checkpoint_every: PosInt = 50
     """Save the whole SLAM state every this many frames."""
-    keep_checkpoints: int = 2
+    keep_checkpoints: NonNegInt = 2
     """Complete checkpoints kept on disk."""
     deterministic: bool = True
     """Use deterministic algorithms (bitwise reproducible on the CPU)."""
-    threads: int = 0
+    threads: NonNegInt = 0
     """torch intra-op threads; 0 keeps torch's default."""
 
 
 @dataclass(frozen=True)
 class IngestConfig:
-    format: str = "auto"
+    format: Literal["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd", "redwood", "rosbag"] = "auto"
     """Source layout: auto, tum, replica, scannet, 7scenes, neuralrgbd, redwood, rosbag."""
-    stride: int = 1
+    stride: PosInt = 1
     """Keep every stride-th frame."""
-    start: int = 0
+    start: NonNegInt = 0
     """First frame index (after association) to keep."""
-    end: int = -1
+    end: Annotated[int, Range(-1)] = -1
     """One past the last frame index to keep; -1 for all."""
-    compression: str = "zstd"
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
     """MCAP chunk compression: zstd, lz4 or none."""
-    max_time_diff: float = 0.02
+    max_time_diff: NonNeg = 0.02
     """Maximum timestamp difference (s) when associating colour and depth."""
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    max_time_diff: float = 0.02
+    max_time_diff: NonNeg = 0.02
     """Maximum timestamp difference (s) when associating estimated and ground-truth poses."""
-    align: str = "se3"
+    align: Literal["se3", "sim3", "none"] = "se3"
     """Trajectory alignment before ATE: se3 (rigid, no scale), sim3 (with scale) or none."""
-    rpe_delta: float = 1.0
+    rpe_delta: Pos = 1.0
     """RPE pair distance, in rpe_unit."""
-    rpe_unit: str = "frames"
+    rpe_unit: Literal["frames", "seconds"] = "frames"
     """Unit of rpe_delta: frames or seconds."""
-    recon_points: int = 100000
+    recon_points: PosInt = 100000
     """Points sampled (seeded) on each mesh for accuracy / completion."""
-    threshold: float = 0.05
+    threshold: Pos = 0.05
     """Distance (m) under which a sampled point counts as matched (precision, recall, F1)."""
     cull_gt: bool = True
     """Cull the ground-truth mesh to what the ground-truth cameras saw (frustum + depth test);
     applies only where cameras and depth are known (workspace mode)."""
-    cull_tolerance: float = 0.03
+    cull_tolerance: NonNeg = 0.03
     """Occlusion tolerance (m) of the culling depth test."""
-    mesh_align: str = "first_pose"
+    mesh_align: Literal["first_pose", "trajectory", "none"] = "first_pose"
     """How the predicted mesh is brought into the ground-truth world before the reconstruction
     metrics, when both trajectories are given: first_pose (T_gt @ T_est^-1 of the first matched
     frame: the estimate's world anchored at its start; robust for short or straight paths),
     trajectory (the ATE alignment, position-only: ill-posed for short or straight paths) or none."""
-    heldout_every: int = 10
+    heldout_every: PosInt = 10
     """Rendering metrics on every heldout_every-th frame (indices k-1, 2k-1, ...)."""
-    render_stride: int = 4
+    render_stride: PosInt = 4
     """Render every render_stride-th pixel per image axis of a held-out frame."""
 
 
 @dataclass(frozen=True)
 class MeshConfig:
-    step: float = 0.02
+    step: Pos = 0.02
     """Marching-cubes grid step in metres (the surface is extracted on a global grid of this
     spacing, over the allocated voxels only)."""
-    block_voxels: int = 16
+    block_voxels: PosInt = 16
     """Marching cubes runs block by block, a block spanning about this many voxels per axis, so
     memory stays bounded for large scenes."""
-    cull: str = "frustum+depth"
+    cull: Literal["frustum", "frustum+depth"] = "frustum+depth"
     """Culling rule: 'frustum' keeps faces inside some estimated camera's frustum; 'frustum+depth'
     also removes faces behind every camera's observed depth by more than ``tolerance``."""
-    tolerance: float = 0.03
+    tolerance: NonNeg = 0.03
     """Depth-test tolerance of the 'frustum+depth' rule, metres. The same as the evaluation's
     ground-truth culling (eval.cull_tolerance): with 0.05 more grazing-angle faces survive than
     in the culled ground truth, which cost about 5 points of precision on a generated scene."""
-    frame_stride: int = 1
+    frame_stride: PosInt = 1
     """Cull against every frame_stride-th camera (and depth frame)."""
-    min_component_faces: int = 50
+    min_component_faces: NonNegInt = 50
     """Clean-up removes connected components with fewer faces than this (0 keeps all)."""
-    min_component_diameter: float = 0.0
+    min_component_diameter: NonNeg = 0.0
     """Clean-up removes connected components whose bounding-box diagonal is below this, metres
     (0 keeps all)."""
-    decimate_to: int = 0
+    decimate_to: NonNegInt = 0
     """Quadric edge-collapse decimation to this many faces; 0 disables it."""
 
 
 @dataclass(frozen=True)
 class RefineConfig:
-    iters: int = 1000
+    iters: NonNegInt = 1000
     """K: joint iterations over all frames after the SLAM pass (0 passes the slam outputs
     through unchanged); an iteration costs about one mapping iteration of as many rays. On one
     300-frame 640x480 clean generated scene's SLAM pass (ATE 0.600 cm): 200 iterations 0.582,
     600 0.497, 1000 0.470-0.477 cm (lr_pose 0.001-0.0005; 110-130 s, a third of the SLAM pass).
     Mostly the frame-to-frame jitter goes (RPE over 5 frames 0.36 -> 0.12 cm); the slow drift
     along the path falls less (0.52 -> 0.46 cm)."""
-    pixels: int = 2048
+    pixels: PosInt = 2048
     """Rays per iteration, stratified over every frame of the pixel database (pixels / N each,
     at least one)."""
-    lr_embed: float = 0.004
+    lr_embed: NonNeg = 0.004
     """Learning rate of the voxel embeddings (mapping's)."""
-    lr_plane: float = 0.004
+    lr_plane: NonNeg = 0.004
     """Learning rate of the tri-planes (mapping's)."""
-    lr_decoder: float = 0.001
+    lr_decoder: NonNeg = 0.001
     """Learning rate of both decoders (mapping's)."""
-    lr_pose: float = 0.0005
+    lr_pose: NonNeg = 0.0005
     """Learning rate of the poses. Half mapping's. On the 300-frame scene (1000 iterations)
     0.0005 and 0.001 gave 0.477 and 0.470 cm, 0.0003 0.512 at 600 iterations and 0.0001 0.582 at
     200; on a 40-frame 160x120 scene with 200 iterations 0.0001 had been best."""
-    lr_final: float = 0.1
+    lr_final: NonNeg = 0.1
     """The learning rates fall linearly to this fraction of their value at the last iteration."""
     optimize_poses: bool = True
     """Optimise every frame's pose with the map. False refines the map only."""
@@ -333,41 +370,41 @@ class RefineConfig:
     (1.5-1.7 cm after alignment on the 300-frame clean generated scene, against 0.6 cm RMSE), and
     a mesh placed in the ground-truth world by the first pose inherits that error. Measured there:
     F1 92.8 % anchored, 95.2 % free (same slam pass), ATE unchanged (0.63 cm)."""
-    eval_pixels: int = 256
+    eval_pixels: PosInt = 256
     """Stored pixels per frame (the first ones: a random sample) on which the loss before and
     after refinement is measured, with deterministic bin-midpoint samples."""
-    checkpoint_every: int = 50
+    checkpoint_every: PosInt = 50
     """Save the whole refinement state every this many iterations."""
-    keep_checkpoints: int = 2
+    keep_checkpoints: NonNegInt = 2
     """Complete checkpoints kept on disk."""
 
 
 @dataclass(frozen=True)
 class TextureConfig:
-    size: int = 2048
+    size: Annotated[int, Range(16)] = 2048
     """Width and height of the square texture atlas, texels."""
-    padding: int = 4
+    padding: NonNegInt = 4
     """Texels between the charts of the atlas (xatlas), and the seam dilation in texels."""
-    max_faces: int = 10000
+    max_faces: NonNegInt = 10000
     """Meshes with more faces are decimated (quadric edge collapse) to this many before the UV
     unwrap: xatlas takes about 0.3 ms per face on 2 CPU cores (3 s at 10k faces, minutes at
     100k). The textured mesh is the light deliverable, its texture carries the colour detail;
     mesh.ply keeps the full geometry. 0 keeps every face."""
-    mode: str = "field"
+    mode: Literal["field", "photometric"] = "field"
     """Texel colours: 'field' queries the colour decoder at each texel's surface point;
     'photometric' projects the input frames with the estimated poses (view angle and distance
     weighted, depth tested), with the field's colour where no frame sees the texel."""
-    frame_stride: int = 5
+    frame_stride: PosInt = 5
     """Photometric mode: project every frame_stride-th frame."""
-    depth_tolerance: float = 0.03
+    depth_tolerance: Pos = 0.03
     """Photometric mode: a frame sees a texel when its depth there is within this many metres of
     the texel's depth."""
-    min_cos: float = 0.2
+    min_cos: Annotated[float, Range(-1.0, 1.0)] = 0.2
     """Photometric mode: frames viewing a texel at a larger angle (cosine below this) are
     ignored."""
-    chunk: int = 65536
+    chunk: PosInt = 65536
     """Texels per batched field query."""
-    preview_size: int = 512
+    preview_size: Annotated[int, Range(16)] = 512
     """Edge of each panel of the preview PNG, pixels."""
 
 
@@ -375,7 +412,7 @@ class TextureConfig:
 class Config:
     seed: int = 0
     """One seed drives every random choice."""
-    device: str = "cpu"
+    device: Literal["cpu", "cuda"] = "cpu"
     """Torch device: cpu or cuda."""
     ingest: IngestConfig = field(default_factory=IngestConfig)
     volume: VolumeConfig = field(default_factory=VolumeConfig)
@@ -395,6 +432,20 @@ class Config:
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """``value`` checked against the field type ``tp`` (plain, ``Literal`` or ``Annotated`` with a
+    :class:`Range`), ints widened to float where a float is expected; ConfigError otherwise."""
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        if value not in tp.__args__:
+            allowed = ", ".join(str(a) for a in tp.__args__)
+            raise ConfigError(f"{where}: must be one of {allowed}; got {value!r}")
+        return value
+    if origin is Annotated:
+        value = _coerce(value, tp.__origin__, where)
+        for rng in (m for m in tp.__metadata__ if isinstance(m, Range)):
+            if not rng.allows(value):
+                raise ConfigError(f"{where}: must be {rng.describe()}; got {value!r}")
+        return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
@@ -411,7 +462,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
 
 
 def _build(cls: type, data: dict, where: str = "") -> Any:
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:

@@ -33,7 +33,7 @@ from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
-from spslam.meshing import CULL_RULES, clean_mesh, cull_mesh, extract_mesh, submesh
+from spslam.meshing import clean_mesh, cull_mesh, extract_mesh, submesh
 
 FIELD_SECTIONS = ("device", "volume", "triplane", "decoder")
 """Config sections that define the scene field the model is loaded into."""
@@ -111,14 +111,7 @@ def _build(tmp: Path, cfg: Config, model: Path, trajectory: Path, scan: Path, lo
 
 
 def _check(cfg: Config) -> None:
-    """One-line errors for mesh settings out of range (before anything runs)."""
-    m = cfg.mesh
-    if m.cull not in CULL_RULES:
-        raise StageError(f"mesh.cull must be one of {', '.join(CULL_RULES)}; got '{m.cull}'")
-    if not (m.step > 0 and m.block_voxels >= 1 and m.frame_stride >= 1 and m.tolerance >= 0
-            and m.min_component_faces >= 0 and m.decimate_to >= 0):
-        raise StageError("mesh: step > 0, block_voxels >= 1, frame_stride >= 1 and tolerance, "
-                         f"min_component_faces, decimate_to >= 0 are required; got {m}")
+    """A one-line error when the device is not available (the config checked every range)."""
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise StageError(f"device '{cfg.device}' requested but CUDA is not available")
 

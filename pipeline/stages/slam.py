@@ -120,14 +120,6 @@ def _summary(slam: SpSlam) -> dict:
 def run(ws: Workspace, cfg: Config, force: bool = False,
         log: Callable[[str], None] = print) -> SlamResult:
     """Run the SLAM pass on the workspace's ingested scan."""
-    if cfg.volume.fusion_mode not in ("average", "residual"):
-        raise StageError(f"volume.fusion_mode must be 'average' or 'residual'; got "
-                         f"'{cfg.volume.fusion_mode}'")
-    if cfg.encoder.init not in ("encoder", "normal"):
-        raise StageError(f"encoder.init must be 'encoder' or 'normal'; got '{cfg.encoder.init}'")
-    if cfg.mapping.holdout_every < 0 or cfg.mapping.holdout_every == 1:
-        raise StageError(f"mapping.holdout_every must be 0 (off) or at least 2; got "
-                         f"{cfg.mapping.holdout_every}")
     rec = ws.require_done("ingest")
     scan = ws.artifact("ingest", "scan")
     inputs = {"scan": rec["outputs"][ARTIFACTS["ingest"]["scan"]]}

@@ -39,7 +39,6 @@ from spslam.meshing import clean_mesh
 from spslam.texturing import (PhotometricBaker, bake_field, dilate, face_normals, rasterise,
                               surface_points, top_down_view, unwrap)
 
-TEXTURE_MODES = ("field", "photometric")
 FIELD_SECTIONS = ("device", "volume", "triplane", "decoder")
 _MATERIAL = "texture"
 
@@ -60,15 +59,7 @@ def stage_config(cfg: Config) -> dict:
 
 
 def _check(cfg: Config) -> None:
-    """One-line errors for texture settings out of range (before anything runs)."""
-    t = cfg.texture
-    if t.mode not in TEXTURE_MODES:
-        raise StageError(f"texture.mode must be one of {', '.join(TEXTURE_MODES)}; got "
-                         f"'{t.mode}'")
-    if not (t.size >= 16 and t.padding >= 0 and t.max_faces >= 0 and t.frame_stride >= 1
-            and t.chunk >= 1 and t.preview_size >= 16 and t.depth_tolerance >= 0):
-        raise StageError("texture: size, preview_size >= 16, frame_stride, chunk >= 1 and "
-                         f"padding, max_faces, depth_tolerance >= 0 are required; got {t}")
+    """A one-line error when the device is not available (the config checked every range)."""
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise StageError(f"device '{cfg.device}' requested but CUDA is not available")
 

@@ -69,3 +69,40 @@ def test_saved_config_round_trip_is_exact(tmp_path, name):
     path.write_text(dump_config(cfg))
     assert json.dumps(to_dict(load_saved(path)), sort_keys=True) == \
         json.dumps(to_dict(cfg), sort_keys=True)
+
+
+@pytest.mark.parametrize("item, needle", [
+    ("volume.voxel_size=-0.04", "volume.voxel_size: must be > 0"),
+    ("volume.voxel_size=0", "volume.voxel_size: must be > 0"),
+    ("tracking.iters=-3", "tracking.iters: must be >= 0"),
+    ("mapping.pixels=0", "mapping.pixels: must be >= 1"),
+    ("mapping.holdout_every=1", "mapping.holdout_every: must be >= 0 and not 1"),
+    ("texture.min_cos=2", "texture.min_cos: must be in [-1, 1]"),
+    ("ingest.end=-2", "ingest.end: must be >= -1"),
+    ("device=tpu", "device: must be one of cpu, cuda; got 'tpu'"),
+    ("decoder.point_input=bogus", "decoder.point_input: must be one of none, world, periodic"),
+])
+def test_out_of_range_and_unknown_choices_name_the_key_and_the_allowed(item, needle):
+    with pytest.raises(RecipeError) as e:
+        load_recipe("base", [item])
+    assert needle in str(e.value)
+
+
+def test_every_default_is_within_its_range():
+    from spslam.config import from_dict, to_dict
+
+    assert from_dict(to_dict(Config())) == Config()
+
+
+def test_a_value_then_a_key_below_it_is_an_error():
+    with pytest.raises(RecipeError, match="'tracking' was set to a value, not a section"):
+        parse_overrides(["tracking=5", "tracking.iters=3"])
+    with pytest.raises(RecipeError, match="tracking: expected a mapping"):
+        load_recipe("base", ["tracking.iters=3", "tracking=5"])
+
+
+def test_a_binary_recipe_is_one_error(tmp_path):
+    bad = tmp_path / "bin.yaml"
+    bad.write_bytes(bytes(range(256)))
+    with pytest.raises(RecipeError, match="bin.yaml: cannot parse recipe"):
+        load_recipe(str(bad))
