@@ -81,10 +81,10 @@ def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | Non
         src = Path(spec.source)
         if stages[0] == "ingest" and not src.exists():
             raise ScanFailed(f"{src}: no such source recording")
-        ws.root.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(ws.config_path, dump_config(cfg))
-        run_chain(ws, cfg, src=src, start=stages[0], stop=stages[-1],
-                  echo=stage_logger(ws.log_path("batch"), echo=False))
+        with ws.lock():
+            atomic_write_text(ws.config_path, dump_config(cfg))
+            run_chain(ws, cfg, src=src, start=stages[0], stop=stages[-1],
+                      echo=stage_logger(ws.log_path("batch"), echo=False))
     except Exception as e:
         raise ScanFailed(_one_line(e)) from None
     wall = (prev or {}).get("wall_s", 0.0) + time.perf_counter() - t0

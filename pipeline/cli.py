@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.errors import PipelineError
+from pipeline.errors import PipelineError, StageError
 from pipeline.progress import stage_logger
 from pipeline.recipes import dump_config, load_recipe, load_saved
 from pipeline.workspace import STAGES, Workspace, atomic_write_text
@@ -33,6 +33,16 @@ def resolve_config(ws: Workspace, recipe: str | None, sets, default: str = "base
 
 def save_config(ws: Workspace, cfg) -> None:
     atomic_write_text(ws.config_path, dump_config(cfg))
+
+
+def run_stage_command(ws: Path, stage: str, recipe, sets, extra, call) -> None:
+    """A one-stage command: resolve the config (reads only), then, holding the workspace lock,
+    ``call(workspace, cfg, log)`` and save the resolved config. Nothing is written unlocked."""
+    workspace = Workspace(ws)
+    cfg = resolve_config(workspace, recipe, tuple(sets) + tuple(extra))
+    with workspace.lock():
+        call(workspace, cfg, stage_logger(workspace.log_path(stage)))
+        save_config(workspace, cfg)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -82,12 +92,10 @@ def ingest(src, ws, fmt, stride, start, end, recipe, sets, force) -> None:
     """Convert the recording SRC into WS/ingest/scan.mcap."""
     from pipeline.stages import ingest as stage
 
-    workspace = Workspace(ws)
     extra = [f"ingest.{k}={v}" for k, v in
              (("format", fmt), ("stride", stride), ("start", start), ("end", end)) if v is not None]
-    cfg = resolve_config(workspace, recipe, tuple(sets) + tuple(extra))
-    stage.run(workspace, cfg, src, force=force, log=stage_logger(workspace.log_path("ingest")))
-    save_config(workspace, cfg)
+    run_stage_command(ws, "ingest", recipe, sets, extra,
+                      lambda w, cfg, log: stage.run(w, cfg, src, force=force, log=log))
 
 
 @cli.command()
@@ -101,11 +109,9 @@ def slam(ws, device, recipe, sets, force) -> None:
     """Run the SLAM pass on WS's ingested scan (resumes from the newest checkpoint)."""
     from pipeline.stages import slam as stage
 
-    workspace = Workspace(ws)
     extra = (f"device={device}",) if device else ()
-    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
-    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("slam")))
-    save_config(workspace, cfg)
+    run_stage_command(ws, "slam", recipe, sets, extra,
+                      lambda w, cfg, log: stage.run(w, cfg, force=force, log=log))
 
 
 @cli.command()
@@ -121,11 +127,9 @@ def refine(ws, iters, recipe, sets, force) -> None:
     newest checkpoint)."""
     from pipeline.stages import refine as stage
 
-    workspace = Workspace(ws)
     extra = (f"refine.iters={iters}",) if iters is not None else ()
-    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
-    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("refine")))
-    save_config(workspace, cfg)
+    run_stage_command(ws, "refine", recipe, sets, extra,
+                      lambda w, cfg, log: stage.run(w, cfg, force=force, log=log))
 
 
 @cli.command()
@@ -141,11 +145,9 @@ def mesh(ws, step, cull, recipe, sets, force) -> None:
     """Extract, cull and clean WS's mesh from the slam stage's scene model."""
     from pipeline.stages import mesh as stage
 
-    workspace = Workspace(ws)
     extra = tuple(f"mesh.{k}={v}" for k, v in (("step", step), ("cull", cull)) if v is not None)
-    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
-    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("mesh")))
-    save_config(workspace, cfg)
+    run_stage_command(ws, "mesh", recipe, sets, extra,
+                      lambda w, cfg, log: stage.run(w, cfg, force=force, log=log))
 
 
 @cli.command()
@@ -162,12 +164,10 @@ def texture(ws, size, mode, recipe, sets, force) -> None:
     """UV-unwrap WS's culled mesh, bake its texture and export GLB and OBJ + MTL + PNG."""
     from pipeline.stages import texture as stage
 
-    workspace = Workspace(ws)
     extra = tuple(f"texture.{k}={v}" for k, v in (("size", size), ("mode", mode))
                   if v is not None)
-    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
-    stage.run(workspace, cfg, force=force, log=stage_logger(workspace.log_path("texture")))
-    save_config(workspace, cfg)
+    run_stage_command(ws, "texture", recipe, sets, extra,
+                      lambda w, cfg, log: stage.run(w, cfg, force=force, log=log))
 
 
 @cli.command("eval")
@@ -203,11 +203,9 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
         raise click.UsageError("give a workspace WS, or --out DIR with --traj / --mesh")
     if traj is not None or mesh is not None:
         raise click.UsageError("--traj and --mesh belong to the external mode (with --out DIR)")
-    workspace = Workspace(ws)
-    cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
-    stage.run(workspace, cfg, gt_traj=gt_traj, gt_mesh=gt_mesh, force=force,
-              log=stage_logger(workspace.log_path("eval")))
-    save_config(workspace, cfg)
+    run_stage_command(ws, "eval", recipe, sets, extra,
+                      lambda w, cfg, log: stage.run(w, cfg, gt_traj=gt_traj, gt_mesh=gt_mesh,
+                                                    force=force, log=log))
 
 
 @cli.command("run")
@@ -244,9 +242,10 @@ def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, recipe, sets, force) -
             raise click.UsageError("give the source recording SRC, or --from a stage after "
                                    "ingest")
         start = "slam"  # the workspace's scan is already ingested
-    save_config(workspace, cfg)
-    run_chain(workspace, cfg, src=src, start=start, stop=stop, force=force, echo=click.echo,
-              gt_traj=gt_traj, gt_mesh=gt_mesh)
+    with workspace.lock():
+        save_config(workspace, cfg)
+        run_chain(workspace, cfg, src=src, start=start, stop=stop, force=force, echo=click.echo,
+                  gt_traj=gt_traj, gt_mesh=gt_mesh)
     if (stop or "eval") == "eval" and workspace.artifact("eval", "report_html").exists():
         click.echo(f"run: report at {workspace.artifact('eval', 'report_html')}")
 
@@ -271,7 +270,10 @@ def pretrain_encoder(out: Path, recipe: Path | None, sets) -> None:
 @click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
 def status(ws: Path) -> None:
     """Print the table of stages of workspace WS."""
-    rows = Workspace(ws).status_rows()
+    workspace = Workspace(ws)
+    if not workspace.manifest_path.is_file():
+        raise StageError(f"{ws}: not a workspace (no {workspace.manifest_path.name})")
+    rows = workspace.status_rows()
     click.echo(f"{'stage':<8} {'status':<12} {'key':<13} {'wall s':>8}  ended / error")
     for r in rows:
         wall = f"{r['wall_s']:.1f}" if r["wall_s"] is not None else ""
@@ -338,6 +340,13 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
     return f"warning: {message}\n"
 
 
+def _click_line(e: click.ClickException) -> str:
+    """Click's usage or parameter error as one line, prefixed with the command it concerns."""
+    msg = " ".join(e.format_message().split())
+    ctx = getattr(e, "ctx", None)
+    return f"{ctx.command_path}: {msg}" if ctx is not None else msg
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one-line errors, exit code 2 for user errors."""
     warnings.formatwarning = _one_line_warning
@@ -347,7 +356,7 @@ def main(argv: list[str] | None = None) -> None:
         click.echo("aborted", err=True)
         sys.exit(130)
     except click.ClickException as e:
-        e.show()
+        click.echo(f"error: {_click_line(e)}", err=True)
         sys.exit(e.exit_code)
     except PipelineError as e:
         if _DEBUG["on"]:

@@ -133,16 +133,17 @@ def rerun_archive(archive: Path, dest: Path, max_bytes: int = MAX_MEMBER_BYTES,
         manifest = json.loads(files[MANIFEST].read_text())
         config_text = files[CONFIG].read_text()
     ws = Workspace(dest)
-    _install_ingest(archive, ws, manifest, max_bytes)
-    atomic_write_text(ws.config_path, config_text)
-    cfg = load_saved(ws.config_path)
-    stages = done_stages(manifest)
-    if info.versions.get("code_version") != code_version():
-        echo(f"verify: archived with code {info.versions.get('code_version')}, rerun with "
-             f"{code_version()}: differences may come from the code")
-    later = [s for s in stages if s != "ingest"]
-    if later:
-        run_chain(ws, cfg, start=later[0], stop=later[-1], echo=echo)
+    with ws.lock():
+        _install_ingest(archive, ws, manifest, max_bytes)
+        atomic_write_text(ws.config_path, config_text)
+        cfg = load_saved(ws.config_path)
+        stages = done_stages(manifest)
+        if info.versions.get("code_version") != code_version():
+            echo(f"verify: archived with code {info.versions.get('code_version')}, rerun with "
+                 f"{code_version()}: differences may come from the code")
+        later = [s for s in stages if s != "ingest"]
+        if later:
+            run_chain(ws, cfg, start=later[0], stop=later[-1], echo=echo)
     comps = _compare(archive, ws, stages, cfg, max_bytes)
     for c in comps:
         echo(f"verify: {c.what:<28} archived {c.archived:<24} rerun {c.rerun:<28} "

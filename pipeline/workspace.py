@@ -26,6 +26,7 @@ import json
 import os
 import resource
 import shutil
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +78,9 @@ ARTIFACTS: dict[str, dict[str, str]] = {
 }
 
 MANIFEST_VERSION = 1
+
+_HELD: dict[tuple[str, int], int] = {}
+"""(workspace root, thread) -> depth of the workspace locks this process holds."""
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -208,7 +212,29 @@ class Workspace:
     # -- lock ----------------------------------------------------------------------------------
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
-        """Hold the workspace's exclusive lock, or fail at once with WorkspaceLockedError."""
+        """Hold the workspace's exclusive lock, or fail at once with WorkspaceLockedError.
+
+        Re-entrant within a thread: a command holds it around everything it writes, and the
+        stage it runs takes it again. The folder is created here (the lock file lives in it)."""
+        if self.root.exists() and not self.root.is_dir():
+            raise StageError(f"{self.root}: not a workspace folder (a file is in its place)")
+        held = (str(self.root.resolve()), threading.get_ident())
+        if _HELD.get(held):
+            _HELD[held] += 1
+            try:
+                yield
+            finally:
+                _HELD[held] -= 1
+            return
+        with self._flock():
+            _HELD[held] = 1
+            try:
+                yield
+            finally:
+                del _HELD[held]
+
+    @contextlib.contextmanager
+    def _flock(self) -> Iterator[None]:
         self.root.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -256,7 +282,7 @@ class Workspace:
         """Run ``body(tmp_dir, key)`` atomically unless a done record with the same key exists.
 
         ``body`` writes the stage's outputs into ``tmp_dir`` and may return extra plain data to
-        record in the manifest (``result``). The caller holds no lock; this takes it.
+        record in the manifest (``result``). This takes the workspace lock (re-entrant).
         """
         with self.lock():
             key = self.stage_key(stage, config, inputs)
