@@ -23,10 +23,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.archive_io import MAX_MEMBER_BYTES, read_archive, write_archive_file
+from pipeline.archive_io import MAX_MEMBER_BYTES, name_problem, read_archive, write_archive_file
 from pipeline.errors import ArchiveError, StageError
 from pipeline.provenance import package_versions
-from pipeline.workspace import STAGES, Workspace, code_version, sha256_file
+from pipeline.workspace import STAGES, Workspace, code_version, manifest_problem, sha256_file
 
 SUMS = "SHA256SUMS"
 MANIFEST = "manifest.json"
@@ -71,12 +71,25 @@ def _stage_members(ws: Workspace, manifest: dict) -> list[tuple[str, Path, str]]
     members = []
     for stage in done_stages(manifest):
         for rel, digest in sorted(manifest["stages"][stage].get("outputs", {}).items()):
-            path = ws.stage_dir(stage) / rel
+            path = _inside(ws, stage, rel)
             if not path.is_file() or sha256_file(path) != digest:
                 raise StageError(f"{path}: missing or changed since the manifest recorded it; "
                                  f"rerun `spslam-pipeline {stage}`")
             members.append((f"{stage}/{rel}", path, digest))
     return members
+
+
+def _inside(ws: Workspace, stage: str, rel: str) -> Path:
+    """The file of output ``rel`` of ``stage``, refused (ArchiveError) unless its member name is
+    a clean relative path and the file, links resolved, lies inside the workspace."""
+    path = ws.stage_dir(stage) / rel
+    problem = name_problem(f"{stage}/{rel}")
+    if problem is None and not path.resolve().is_relative_to(ws.root.resolve()):
+        problem = "resolves outside the workspace"
+    if problem:
+        raise ArchiveError(f"{ws.manifest_path}: output {rel!r} of stage '{stage}': {problem}; "
+                           "an archive holds only the workspace's own files")
+    return path
 
 
 def write_archive(ws: Workspace, out: Path) -> ArchiveInfo:
@@ -163,7 +176,8 @@ def verify_archive(archive: Path, max_bytes: int = MAX_MEMBER_BYTES) -> ArchiveI
     if CONFIG not in hashes:
         raise ArchiveError(f"{archive}: member {CONFIG}: missing")
     manifest = _json_member(archive, MANIFEST, kept)
-    if not isinstance(manifest.get("stages"), dict):
-        raise ArchiveError(f"{archive}: member {MANIFEST}: no stage records")
+    problem = manifest_problem(manifest) if "stages" in manifest else "no stage records"
+    if problem:
+        raise ArchiveError(f"{archive}: member {MANIFEST}: {problem}")
     stages = _check_manifest(archive, hashes, manifest)
     return ArchiveInfo(archive, len(hashes), tuple(stages), _json_member(archive, VERSIONS, kept))

@@ -1,9 +1,9 @@
 """Reading and writing scan archives (``.tar.zst``) safely.
 
-Reading streams the archive once and refuses, before any byte of it is used, a member with an
-absolute path, a ``..`` component, a symbolic or hard link (whatever it points to), a device file
-or FIFO, anything that is not a regular file or folder, a name that appears twice, or a size over
-``max_bytes``. Each refusal is an :class:`ArchiveError` naming the archive and the member.
+Reading streams the archive once and refuses, before any byte of it is used, a member whose name
+is not a clean relative path (absolute, a ``..`` component, an empty segment, not normalised), a
+symbolic or hard link (whatever it points to), a device file or FIFO, anything that is not a
+regular file or folder, a name that appears twice, or a size over ``max_bytes``. Each refusal is an :class:`ArchiveError` naming the archive and the member.
 Extraction writes regular files only, below the destination, never through an existing link.
 """
 
@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import io
+import contextlib
 import os
+import posixpath
 import tarfile
 from pathlib import Path, PurePosixPath
 from typing import BinaryIO, Callable, Iterator
@@ -24,13 +26,24 @@ MAX_MEMBER_BYTES = 8 << 30  # 8 GiB: far above a scan's MCAP, far below a decomp
 _CHUNK = 1 << 20
 
 
+def name_problem(name: str) -> str | None:
+    """Why ``name`` is not a clean relative POSIX path (an archive member's), or None."""
+    if name.startswith("/") or PurePosixPath(name).is_absolute():
+        return "absolute path"
+    if ".." in name.split("/"):
+        return "path with '..'"
+    if "" in name.split("/"):
+        return "path with an empty segment"
+    if posixpath.normpath(name) != name or "\\" in name:
+        return "path that is not normalised"
+    return None
+
+
 def member_problem(m: tarfile.TarInfo, max_bytes: int) -> str | None:
     """Why a member may not be extracted, or None when it is safe."""
-    p = PurePosixPath(m.name)
-    if m.name.startswith("/") or p.is_absolute():
-        return "absolute path"
-    if ".." in p.parts:
-        return "path with '..'"
+    problem = name_problem(m.name)
+    if problem:
+        return problem
     if m.issym() or m.islnk():
         return f"link (to {m.linkname!r}); archives hold regular files only"
     if m.isdev():
@@ -54,23 +67,32 @@ def iter_files(archive: Path, max_bytes: int = MAX_MEMBER_BYTES
     """
     archive = Path(archive)
     seen: set[str] = set()
+    with readable(archive), open(archive, "rb") as raw, \
+            zstandard.ZstdDecompressor().stream_reader(raw) as zr, \
+            tarfile.open(fileobj=zr, mode="r|") as tar:
+        for m in tar:
+            problem = member_problem(m, max_bytes)
+            if problem is None and m.name in seen:
+                problem = "appears twice"
+            if problem:
+                raise _fail(archive, m.name, problem)
+            seen.add(m.name)
+            if m.isreg():
+                yield m.name, tar.extractfile(m)
+
+
+@contextlib.contextmanager
+def readable(archive: Path) -> Iterator[None]:
+    """Turn the errors of reading a missing, damaged or truncated archive into an ArchiveError.
+    Wraps both the member iteration and the reading of each member's stream (which runs in the
+    caller's frame, not in :func:`iter_files`)."""
     try:
-        with open(archive, "rb") as raw, \
-                zstandard.ZstdDecompressor().stream_reader(raw) as zr, \
-                tarfile.open(fileobj=zr, mode="r|") as tar:
-            for m in tar:
-                problem = member_problem(m, max_bytes)
-                if problem is None and m.name in seen:
-                    problem = "appears twice"
-                if problem:
-                    raise _fail(archive, m.name, problem)
-                seen.add(m.name)
-                if m.isreg():
-                    yield m.name, tar.extractfile(m)
+        yield
     except FileNotFoundError:
         raise ArchiveError(f"{archive}: no such archive") from None
     except (tarfile.TarError, zstandard.ZstdError, EOFError) as e:
-        raise ArchiveError(f"{archive}: not a readable .tar.zst archive ({e})") from None
+        detail = " ".join(str(e).split()) or type(e).__name__
+        raise ArchiveError(f"{archive}: not a readable .tar.zst archive ({detail})") from None
 
 
 def _copy(stream: BinaryIO, sink: Callable[[bytes], object]) -> str:
@@ -85,11 +107,12 @@ def read_archive(archive: Path, keep: set[str] = frozenset(), max_bytes: int = M
                  ) -> tuple[dict[str, str], dict[str, bytes]]:
     """sha256 of every file member, and the bytes of the members named in ``keep``."""
     hashes, kept = {}, {}
-    for name, stream in iter_files(archive, max_bytes):
-        parts: list[bytes] = []
-        hashes[name] = _copy(stream, parts.append if name in keep else (lambda b: None))
-        if name in keep:
-            kept[name] = b"".join(parts)
+    with readable(archive):
+        for name, stream in iter_files(archive, max_bytes):
+            parts: list[bytes] = []
+            hashes[name] = _copy(stream, parts.append if name in keep else (lambda b: None))
+            if name in keep:
+                kept[name] = b"".join(parts)
     return hashes, kept
 
 
@@ -100,18 +123,25 @@ def extract(archive: Path, dest: Path, names: set[str] | None = None,
     dest.mkdir(parents=True, exist_ok=True)
     base = dest.resolve()
     out = {}
-    for name, stream in iter_files(archive, max_bytes):
-        if names is not None and name not in names:
-            continue
-        target = base / name
-        if not target.resolve().is_relative_to(base):
-            raise _fail(archive, name, f"would be written outside {dest}")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
-        with os.fdopen(fd, "wb") as f:
-            _copy(stream, f.write)
-        out[name] = target
+    with readable(archive):
+        for name, stream in iter_files(archive, max_bytes):
+            if names is not None and name not in names:
+                continue
+            out[name] = _extract_one(archive, dest, base, name, stream)
     return out
+
+
+def _extract_one(archive: Path, dest: Path, base: Path, name: str, stream: BinaryIO) -> Path:
+    """Write one member's stream to ``base / name`` (never outside ``base``, never through a
+    link); its path."""
+    target = base / name
+    if not target.resolve().is_relative_to(base):
+        raise _fail(archive, name, f"would be written outside {dest}")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+    with os.fdopen(fd, "wb") as f:
+        _copy(stream, f.write)
+    return target
 
 
 def write_archive_file(out: Path, members: list[tuple[str, bytes | Path]], level: int = 10) -> None:

@@ -183,9 +183,13 @@ class Workspace:
             return {"version": MANIFEST_VERSION, "stages": {}}
         try:
             data = json.loads(self.manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, ValueError) as e:
             raise StageError(f"{self.manifest_path}: unreadable manifest ({e})") from None
-        data.setdefault("stages", {})
+        if isinstance(data, dict):
+            data.setdefault("stages", {})
+        problem = manifest_problem(data)
+        if problem:
+            raise StageError(f"{self.manifest_path}: damaged manifest: {problem}")
         return data
 
     def write_manifest(self, data: dict) -> None:
@@ -351,6 +355,37 @@ class Workspace:
                 "error": (rec or {}).get("error", ""),
             })
         return rows
+
+
+STATUSES = ("running", "done", "failed", "stale")
+_RECORD_TYPES = {"key": (str, "string"), "error": (str, "string"), "ended": (str, "string"),
+                 "outputs": (dict, "object"), "inputs": (dict, "object"),
+                 "wall_s": ((int, float), "number")}
+
+
+def manifest_problem(data: Any) -> str | None:
+    """What is wrong with the structure of manifest ``data``, or None: a JSON object whose
+    ``stages`` maps known stage names to records, each with a ``status`` of :data:`STATUSES` and,
+    where present, fields of the types in ``_RECORD_TYPES`` (``outputs``: file names to hashes)."""
+    if not isinstance(data, dict):
+        return f"expected a JSON object, got a {type(data).__name__}"
+    stages = data.get("stages")
+    if not isinstance(stages, dict):
+        return f"'stages' must be an object, got a {type(stages).__name__}"
+    for stage, rec in stages.items():
+        if stage not in STAGES:
+            return f"unknown stage '{stage}'"
+        if not isinstance(rec, dict):
+            return f"stage '{stage}': record must be an object"
+        if rec.get("status") not in STATUSES:
+            return f"stage '{stage}': status must be one of {', '.join(STATUSES)}"
+        for name, (tp, label) in _RECORD_TYPES.items():
+            if name in rec and not isinstance(rec[name], tp):
+                return f"stage '{stage}': '{name}' must be a {label}"
+        if not all(isinstance(k, str) and isinstance(v, str)
+                   for k, v in rec.get("outputs", {}).items()):
+            return f"stage '{stage}': 'outputs' must map file names to hashes"
+    return None
 
 
 def _check_stage(stage: str) -> None:
