@@ -83,17 +83,18 @@ def _inside(ws: Workspace, stage: str, rel: str) -> Path:
     """The file of output ``rel`` of ``stage``, refused (ArchiveError) unless its member name is
     a clean relative path and the file, links resolved, lies inside the workspace."""
     path = ws.stage_dir(stage) / rel
-    problem = name_problem(f"{stage}/{rel}")
+    problem = name_problem(rel)
     if problem is None and not path.resolve().is_relative_to(ws.root.resolve()):
-        problem = "resolves outside the workspace"
+        problem = "resolves outside it"
     if problem:
-        raise ArchiveError(f"{ws.manifest_path}: output {rel!r} of stage '{stage}': {problem}; "
-                           "an archive holds only the workspace's own files")
+        raise ArchiveError(f"{ws.manifest_path}: output {rel!r} of stage '{stage}' is not a file "
+                           f"inside the workspace ({problem}); refused")
     return path
 
 
 def write_archive(ws: Workspace, out: Path) -> ArchiveInfo:
     """Archive workspace ``ws`` into ``out`` (atomically), holding the workspace lock."""
+    ws.require_existing()
     with ws.lock():
         manifest = ws.read_manifest()
         stages = done_stages(manifest)

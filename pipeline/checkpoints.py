@@ -55,9 +55,17 @@ def step_of(path: Path) -> int:
     return int(_NAME.match(path.name).group(1))
 
 
+STRUCTURE_ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError)
+"""What ``restore`` raises on a checkpoint of the wrong structure (keys, types or shapes)."""
+
+
 def load_latest(folder: Path, warn: Callable[[str], None] = print,
-                map_location: str | torch.device = "cpu") -> tuple[int, dict] | None:
-    """The newest complete checkpoint as ``(step, state)``, or None when there is none."""
+                map_location: str | torch.device = "cpu",
+                restore: Callable[[dict], Any] = lambda state: state) -> tuple[int, Any] | None:
+    """The newest complete checkpoint as ``(step, restore(state))``, or None when there is none.
+
+    ``restore`` builds what the stage resumes from; when it raises one of
+    :data:`STRUCTURE_ERRORS` the checkpoint is skipped with a warning, like a corrupt one."""
     for path in reversed(list_checkpoints(folder)):
         side = path.with_name(path.name + ".sha256")
         try:
@@ -73,7 +81,11 @@ def load_latest(folder: Path, warn: Callable[[str], None] = print,
         except Exception as e:  # a damaged file must never stop the resume
             warn(f"warning: {path}: checkpoint cannot be loaded ({type(e).__name__}), skipped")
             continue
-        return step_of(path), state
+        try:
+            return step_of(path), restore(state)
+        except STRUCTURE_ERRORS as e:
+            warn(f"warning: {path}: checkpoint has the wrong structure ({type(e).__name__}: "
+                 f"{e}), skipped")
     return None
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.errors import PipelineError, StageError
+from pipeline.errors import PipelineError
 from pipeline.progress import stage_logger
 from pipeline.recipes import dump_config, load_recipe, load_saved
 from pipeline.workspace import STAGES, Workspace, atomic_write_text
@@ -271,8 +271,7 @@ def pretrain_encoder(out: Path, recipe: Path | None, sets) -> None:
 def status(ws: Path) -> None:
     """Print the table of stages of workspace WS."""
     workspace = Workspace(ws)
-    if not workspace.manifest_path.is_file():
-        raise StageError(f"{ws}: not a workspace (no {workspace.manifest_path.name})")
+    workspace.require_existing()
     rows = workspace.status_rows()
     click.echo(f"{'stage':<8} {'status':<12} {'key':<13} {'wall s':>8}  ended / error")
     for r in rows:
@@ -361,7 +360,7 @@ def main(argv: list[str] | None = None) -> None:
     except PipelineError as e:
         if _DEBUG["on"]:
             raise
-        click.echo(f"error: {e}", err=True)
+        click.echo(f"error: {' '.join(str(e).split())}", err=True)  # one line, always
         sys.exit(e.exit_code)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)

@@ -45,6 +45,7 @@ TOPIC_POSE_GT = "/camera/pose_gt"
 TOPIC_TF = "/tf"
 METADATA_NAME = "spslam.scan"
 FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_POSE_GT)
+DEPTH_ENCODINGS = ("16UC1", "mono16")
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
                 "none": CompressionType.NONE}
@@ -176,6 +177,22 @@ class ScanInfo:
     raw: dict
 
 
+def scan_info(record: dict[str, str]) -> ScanInfo:
+    """Decode and check the ``spslam.scan`` record (JSON strings); ValueError, KeyError or
+    TypeError when a value is not JSON, a required key is missing or a value is out of shape."""
+    raw = {k: json.loads(v) for k, v in record.items()}
+    info = ScanInfo(format=str(raw["format"]), num_frames=int(raw["num_frames"]),
+                    width=int(raw["width"]), height=int(raw["height"]),
+                    K=np.array(raw["K"], dtype=np.float64).reshape(3, 3),
+                    depth_scale=float(raw["depth_scale"]),
+                    depth_invalid=tuple(int(v) for v in raw.get("depth_invalid", [0])), raw=raw)
+    if min(info.num_frames, info.width, info.height) < 1 or not info.depth_scale > 0:
+        raise ValueError("num_frames, width, height and depth_scale must be positive")
+    if not np.isfinite(info.K).all():
+        raise ValueError("K must be finite")
+    return info
+
+
 class ScanReader:
     """Streams frames of a scan MCAP one at a time (never the whole scan in memory)."""
 
@@ -190,24 +207,28 @@ class ScanReader:
         return f, make_reader(f, decoder_factories=[DecoderFactory()])
 
     def _read_info(self) -> ScanInfo:
-        f, reader = self._open()
         try:
-            summary = reader.get_summary()
-            if summary is None:
-                raise InputError(self.path, "truncated or incomplete MCAP (no summary section)")
-            meta = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
-        except McapError as e:
+            f, reader = self._open()
+            try:
+                summary = reader.get_summary()
+                if summary is None:
+                    raise InputError(self.path, "truncated or incomplete MCAP (no summary section)")
+                meta = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+            finally:
+                f.close()
+        except (McapError, ValueError, EOFError) as e:
             raise InputError(self.path, f"not a readable MCAP ({e})") from None
-        finally:
-            f.close()
+        for ch in summary.channels.values():
+            if ch.topic in FRAME_TOPICS and ch.message_encoding != "protobuf":
+                raise InputError(self.path, f"channel {ch.topic}: message encoding "
+                                            f"'{ch.message_encoding}', expected 'protobuf'")
         if not meta:
             raise InputError(self.path, f"MCAP has no '{METADATA_NAME}' metadata record")
-        raw = {k: json.loads(v) for k, v in meta[0].metadata.items()}
-        return ScanInfo(format=raw["format"], num_frames=int(raw["num_frames"]),
-                        width=int(raw["width"]), height=int(raw["height"]),
-                        K=np.array(raw["K"], dtype=np.float64).reshape(3, 3),
-                        depth_scale=float(raw["depth_scale"]),
-                        depth_invalid=tuple(raw.get("depth_invalid", [0])), raw=raw)
+        try:
+            return scan_info(meta[0].metadata)
+        except (ValueError, KeyError, TypeError) as e:
+            raise InputError(self.path, f"damaged '{METADATA_NAME}' metadata record "
+                                        f"({type(e).__name__}: {e})") from None
 
     def __len__(self) -> int:
         return self.info.num_frames
@@ -245,7 +266,15 @@ class ScanReader:
         if TOPIC_COLOR not in parts or TOPIC_DEPTH not in parts:
             raise InputError(self.path, f"frame {index} lacks colour or depth")
         log_time, depth_msg = parts[TOPIC_DEPTH]
-        depth_raw = decode_raw_image(depth_msg)
+        if getattr(depth_msg, "encoding", None) not in DEPTH_ENCODINGS:
+            raise InputError(self.path, f"frame {index}: depth encoding "
+                                        f"'{getattr(depth_msg, 'encoding', '?')}', expected "
+                                        f"one of {', '.join(DEPTH_ENCODINGS)}")
+        try:
+            depth_raw = decode_raw_image(depth_msg)
+            rgb = decode_color(parts[TOPIC_COLOR][1])
+        except ValueError as e:
+            raise InputError(self.path, f"frame {index}: {e}") from None
         valid = ~np.isin(depth_raw, self.info.depth_invalid)
         depth = np.where(valid, depth_raw.astype(np.float32) / self.info.depth_scale, 0.0)
         pose = None
@@ -253,7 +282,7 @@ class ScanReader:
             p = parts[TOPIC_POSE_GT][1].pose
             pose = pose_matrix(p.position, p.orientation)
         return ScanFrame(index=index, timestamp=log_time / 1e9,
-                         rgb=decode_color(parts[TOPIC_COLOR][1]),
+                         rgb=rgb,
                          depth=depth.astype(np.float32), depth_raw=depth_raw, pose_gt=pose)
 
 
@@ -262,7 +291,7 @@ def decode_raw_image(msg) -> np.ndarray:
     if msg.encoding == "rgb8":
         arr = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.step)
         return arr[:, : msg.width * 3].reshape(msg.height, msg.width, 3)
-    if msg.encoding in ("16UC1", "mono16"):
+    if msg.encoding in DEPTH_ENCODINGS:
         arr = np.frombuffer(msg.data, "<u2").reshape(msg.height, msg.step // 2)
         return arr[:, : msg.width].astype(np.uint16)
     raise ValueError(f"unsupported RawImage encoding {msg.encoding!r}")

@@ -195,6 +195,11 @@ class Workspace:
     def write_manifest(self, data: dict) -> None:
         atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
+    def require_existing(self) -> None:
+        """StageError unless this folder is a workspace already (it has a manifest)."""
+        if not self.manifest_path.is_file():
+            raise StageError(f"{self.root}: not a workspace (no {self.manifest_path.name})")
+
     def record(self, stage: str) -> dict | None:
         return self.read_manifest()["stages"].get(stage)
 

@@ -263,6 +263,10 @@ class SlamConfig:
     """Use deterministic algorithms (bitwise reproducible on the CPU)."""
     threads: NonNegInt = 0
     """torch intra-op threads; 0 keeps torch's default."""
+    min_depth_fraction: Fraction = 0.01
+    """A frame with less than this fraction of its pixels within [volume.min_depth,
+    volume.max_depth] has no valid depth: tracking and mapping skip it (its pose is the
+    constant-velocity prediction, nothing of it enters the map)."""
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,8 @@ class FrameStats:
     map_ms: float
     map_loss: float
     voxels: int
+    no_depth: bool = False
+    """The frame had no valid depth (``slam.min_depth_fraction``): not tracked, not mapped."""
 
 
 class SpSlam:
@@ -85,6 +87,7 @@ class SpSlam:
         self.covis_valid = torch.zeros(0, cfg.mapping.covis_samples, dtype=torch.bool,
                                        device=self.device)
         self.keyframes: list[int] = []
+        self.skipped: list[int] = []  # frames without valid depth
         self.stats: list[FrameStats] = []
 
     @property
@@ -102,6 +105,8 @@ class SpSlam:
         k = self.num_frames
         rgb = rgb.to(self.device)
         depth = depth.to(self.device, torch.float32)
+        if not self.has_depth(depth):
+            return self._skip_frame(k, rgb, depth, gt_pose)
         t0 = time.perf_counter()
         pose, loss, iters = self._track(k, rgb, depth, gt_pose)
         track_ms = (time.perf_counter() - t0) * 1e3
@@ -118,6 +123,32 @@ class SpSlam:
         map_iters, map_loss = self._map(k)
         stats = FrameStats(k, loss, iters, track_ms, map_iters,
                            (time.perf_counter() - t1) * 1e3, map_loss, self.field.volume.num_voxels)
+        self.stats.append(stats)
+        return stats
+
+    def has_depth(self, depth: Tensor) -> bool:
+        """Whether (H, W) ``depth`` has enough valid pixels to track and map the frame."""
+        v = self.cfg.volume
+        valid = (depth >= v.min_depth) & (depth <= v.max_depth)
+        return float(valid.float().mean()) >= self.cfg.slam.min_depth_fraction
+
+    def _skip_frame(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None
+                    ) -> FrameStats:
+        """Frame k without valid depth: the predicted (or ground-truth) pose, an empty pixel-
+        database entry, no fusion, no mapping."""
+        tc = self.cfg.tracking
+        if not tc.enabled and gt_pose is not None:
+            pose = matrix_to_pose7(gt_pose.to(self.device, torch.float64)).float()
+        elif k >= 2 and tc.const_velocity:
+            pose = constant_velocity(self.poses[k - 2], self.poses[k - 1])
+        else:
+            pose = self.poses[k - 1] if k else torch.tensor(IDENTITY7, device=self.device)
+        self.poses = torch.cat([self.poses, pose.detach()[None].to(self.poses)])
+        self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
+        self._add_covis_points(k)
+        self.skipped.append(k)
+        stats = FrameStats(k, float("nan"), 0, 0.0, 0, 0.0, float("nan"),
+                           self.field.volume.num_voxels, no_depth=True)
         self.stats.append(stats)
         return stats
 
@@ -172,8 +203,8 @@ class SpSlam:
                                    self.gen)
         else:
             ids = select_frames(k, covis, mc, self.gen)
-        if mc.holdout_every > 0:
-            ids = ids[[not self.held_out(int(i)) for i in ids]]
+        if mc.holdout_every > 0 or self.skipped:
+            ids = ids[[not self.held_out(int(i)) and int(i) not in self.skipped for i in ids]]
         iters = mc.iters_first if k == 0 else mc.iters
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
                        iters=iters,
@@ -191,6 +222,7 @@ class SpSlam:
             "covis_pts": self.covis_pts.cpu().clone(),
             "covis_valid": self.covis_valid.cpu().clone(),
             "keyframes": list(self.keyframes),
+            "skipped": list(self.skipped),
             "rng": self.gen.get_state(),
             "stats": [vars(s).copy() for s in self.stats],
         }
@@ -202,6 +234,7 @@ class SpSlam:
         self.covis_pts = state["covis_pts"].to(self.device)
         self.covis_valid = state["covis_valid"].to(self.device)
         self.keyframes = list(state["keyframes"])
+        self.skipped = list(state.get("skipped", []))
         self.gen.set_state(state["rng"])
         self.stats = [FrameStats(**s) for s in state["stats"]]
 

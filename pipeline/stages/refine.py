@@ -97,8 +97,9 @@ def _optimise(tmp: Path, ws: Workspace, cfg: Config, ckpt_dir: Path, log: Callab
     poses = matrix_to_pose7(torch.from_numpy(T)).float().to(cfg.device)
     try:
         before = frame_losses(field, poses, db, K, cfg, cfg.refine.eval_pixels)
-        resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device)
-        state = None if resumed is None else resumed[1]["refine"]
+        resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device,
+                              restore=_refine_state)
+        state = None if resumed is None else resumed[1]
         refiner = Refinement(field, poses, db, K, cfg, state)
     except ValueError as e:  # poses and pixel database of different runs
         raise StageError(f"{traj_path}: does not match {ws.artifact('slam', 'pixeldb')} ({e})"
@@ -138,6 +139,13 @@ def _write_losses(tmp: Path, losses: list, before: np.ndarray, after: np.ndarray
 
 def _finite(values: np.ndarray) -> list:
     return [float(v) if np.isfinite(v) else None for v in values]
+
+
+def _refine_state(state: dict) -> dict:
+    """The refinement state of a checkpoint; KeyError or TypeError when it has none."""
+    if not isinstance(state["refine"], dict):
+        raise TypeError("'refine' is not a state dict")
+    return state["refine"]
 
 
 def run(ws: Workspace, cfg: Config, force: bool = False,

@@ -56,25 +56,42 @@ def stage_config(cfg: Config) -> dict:
     return out
 
 
-def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
+def _new_slam(reader: ScanReader, cfg: Config) -> SpSlam:
     K = torch.tensor(reader.info.K, dtype=torch.float32)
     try:
-        slam = SpSlam(cfg, K, reader.info.width, reader.info.height)
+        return SpSlam(cfg, K, reader.info.width, reader.info.height)
     except EncoderWeightsError as e:
         raise InputError(e.path, e.problem) from None
-    start, timestamps = 0, []
-    resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device)
-    if resumed is not None:
-        start, state = resumed
+
+
+def _resume(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
+            ) -> tuple[SpSlam, int, list]:
+    """(slam, first frame to run, timestamps so far): from the newest usable checkpoint (each
+    tried on a fresh SpSlam, so a wrong-structured one leaves nothing half-loaded), else new."""
+    def restore(state: dict) -> tuple[SpSlam, list]:
+        slam = _new_slam(reader, cfg)
         slam.load_state_dict(state["slam"])
-        timestamps = list(state["timestamps"])
-        log(f"slam: resuming from checkpoint at frame {start}")
+        return slam, list(state["timestamps"])
+
+    resumed = load_latest(ckpt_dir, warn=log, map_location=cfg.device, restore=restore)
+    if resumed is None:
+        return _new_slam(reader, cfg), 0, []
+    start, (slam, timestamps) = resumed
+    log(f"slam: resuming from checkpoint at frame {start}")
+    return slam, start, timestamps
+
+
+def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
+    slam, start, timestamps = _resume(reader, cfg, ckpt_dir, log)
     every = max(cfg.slam.checkpoint_every, 1)
     with progress_bar(len(reader), "slam", "frame") as bar:
         bar.update(start)
         for frame in reader.iter_frames(start):
             gt = None if frame.pose_gt is None else torch.from_numpy(frame.pose_gt)
-            slam.step(torch.from_numpy(frame.rgb.copy()), torch.from_numpy(frame.depth.copy()), gt)
+            st = slam.step(torch.from_numpy(frame.rgb.copy()), torch.from_numpy(frame.depth.copy()),
+                           gt)
+            if st.no_depth:
+                _no_depth(reader, slam, frame.index, log)
             timestamps.append(frame.timestamp)
             bar.update(1)
             done = frame.index + 1
@@ -83,6 +100,20 @@ def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) ->
                                                  "timestamps": timestamps},
                                 keep=cfg.slam.keep_checkpoints)
     return slam, timestamps
+
+
+def _no_depth(reader: ScanReader, slam: SpSlam, index: int, log: Callable) -> None:
+    """Warn that frame ``index`` was skipped for want of depth; StageError when it is the first
+    frame (the map cannot start) or when more than half of the scan's frames are skipped."""
+    log(f"warning: {reader.path}: frame {index} has no valid depth "
+        f"(under slam.min_depth_fraction {slam.cfg.slam.min_depth_fraction:g} of its pixels); "
+        "tracking and mapping skip it")
+    n, total = len(slam.skipped), len(reader)
+    if index == 0:
+        raise StageError(f"{reader.path}: frame 0 has no valid depth, so the map cannot start")
+    if 2 * n > total:
+        raise StageError(f"{reader.path}: {n} of {total} frames have no valid depth; at least "
+                         "half must have")
 
 
 def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
@@ -109,6 +140,7 @@ def _summary(slam: SpSlam) -> dict:
     mapping = [s.map_ms / s.map_iters for s in st if s.map_iters and s.frame > 0]
     return {
         "frames": len(st),
+        "frames_no_depth": len(slam.skipped),
         "voxels": slam.field.volume.num_voxels,
         "model_mb": round(slam.field.nbytes / 1e6, 3),
         "pixeldb_mb": round(slam.pixeldb.nbytes / 1e6, 3),
@@ -144,7 +176,8 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
     outcome = run_checkpointed_stage(ws, "slam", scfg, inputs, body, force=force, log=log)
     summary = outcome.record.get("result", {})
     if not outcome.skipped:
-        log(f"slam: {summary.get('frames')} frames, {summary.get('voxels')} voxels, "
+        log(f"slam: {summary.get('frames')} frames ({summary.get('frames_no_depth')} without "
+            f"depth, skipped), {summary.get('voxels')} voxels, "
             f"model {summary.get('model_mb')} MB, "
             f"tracking {summary.get('track_ms_per_iter')} ms/it, "
             f"mapping {summary.get('map_ms_per_iter')} ms/it")
