@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InputError
-from pipeline.sources.common import read_text
+from pipeline.sources.common import read_text, unit_quaternions
 
 
 def write_tum(path: Path, timestamps, poses: np.ndarray) -> None:
@@ -28,7 +28,7 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such trajectory file")
-    ts, rows = [], []
+    ts, rows, linenos = [], [], []
     for lineno, line in enumerate(read_text(path).splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -42,13 +42,11 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(path, f"line {lineno}: expected 8 values, got {len(vals)}")
         ts.append(vals[0])
         rows.append(vals[1:])
+        linenos.append(lineno)
     if not rows:
         raise InputError(path, "empty trajectory")
     arr = np.array(rows)
-    norms = np.linalg.norm(arr[:, 3:], axis=1)
-    if np.any(norms < 1e-9):
-        raise InputError(path, "zero quaternion")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :3] = Rotation.from_quat(arr[:, 3:] / norms[:, None]).as_matrix()
+    poses[:, :3, :3] = Rotation.from_quat(unit_quaternions(arr[:, 3:], path, linenos)).as_matrix()
     poses[:, :3, 3] = arr[:, :3]
     return np.array(ts), poses

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 import re
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -284,3 +285,16 @@ def build_sequence(fmt: str, root: Path, intrinsics: Intrinsics, depth_scale: fl
         all_files += [p for p in (f.color_path, f.depth_path) if p is not None]
     return SourceSequence(format=fmt, root=root, intrinsics=intrinsics, depth_scale=float(depth_scale),
                           frames=lambda: iter(frames), num_frames=len(frames), files=all_files, **fields)
+
+
+def unit_quaternions(q: np.ndarray, path: Path, linenos: Sequence[int]) -> np.ndarray:
+    """(N, 4) quaternions of the lines ``linenos`` of ``path``, normalised: InputError for a zero
+    one, a warning naming the first line when any is not of unit length (off by over 1e-3)."""
+    norms = np.linalg.norm(q, axis=1)
+    if np.any(norms < 1e-6):
+        raise InputError(path, f"line {linenos[int(np.argmax(norms < 1e-6))]}: zero quaternion")
+    off = np.abs(norms - 1.0) > 1e-3
+    if off.any():
+        warnings.warn(f"{path}: {int(off.sum())} quaternion(s) not of unit length (first on line "
+                      f"{linenos[int(np.argmax(off))]}); normalised", stacklevel=2)
+    return q / norms[:, None]

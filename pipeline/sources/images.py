@@ -22,6 +22,7 @@ from pipeline.sources.base import SourceFrame, SourceSequence
 
 _JPEG_SOI = b"\xff\xd8\xff"
 _JPEG_EOI = b"\xff\xd9"
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
 def _read_bytes(path: Path) -> bytes:
@@ -38,6 +39,9 @@ def _decode(data: bytes, path: Path) -> np.ndarray:
     if data.startswith(_JPEG_SOI) and _JPEG_EOI not in data[-64:]:
         # libjpeg fills a truncated JPEG with grey and only warns: refuse it instead.
         raise InputError(path, "cannot decode image (truncated JPEG)")
+    if data.startswith(_PNG_SIG) and b"IEND" not in data[-12:]:
+        # libpng prints its own lines on stderr for a truncated PNG: refuse it before decoding.
+        raise InputError(path, "cannot decode image (truncated PNG)")
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:
         raise InputError(path, "cannot decode image")

@@ -15,6 +15,7 @@ Layout: ``rgb.txt`` and ``depth.txt`` (lines ``timestamp relative/path``, ``#`` 
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +40,15 @@ def looks_like(path: Path) -> bool:
 
 def read_list(path: Path) -> tuple[list[float], list[Path]]:
     """A ``timestamp relative/path`` list -> (timestamps, absolute paths). Listed files must exist."""
-    times, paths = [], []
+    times, paths, seen = [], [], set()
     for lineno, tokens in common.read_rows(path):
         if len(tokens) < 2:
             raise InputError(path, f"line {lineno}: expected 'timestamp path'")
         times.append(common.parse_floats(tokens[:1], path, lineno)[0])
+        if times[-1] in seen:
+            warnings.warn(f"{path}: line {lineno}: timestamp {tokens[0]} appears twice; the "
+                          "association keeps one frame of the two", stacklevel=2)
+        seen.add(times[-1])
         file = path.parent / tokens[1]
         if not file.is_file():
             raise InputError(file, f"listed in {path.name} line {lineno} but does not exist")
@@ -53,15 +58,15 @@ def read_list(path: Path) -> tuple[list[float], list[Path]]:
 
 def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """``t tx ty tz qx qy qz qw`` lines -> (sorted times (N,), camera-to-world poses (N, 4, 4))."""
-    rows = []
+    rows, linenos = [], []
     for lineno, tokens in common.read_rows(path):
         values = common.parse_floats(tokens, path, lineno)
         if len(values) != 8 or not np.all(np.isfinite(values)):
             raise InputError(path, f"line {lineno}: expected 8 finite numbers 't tx ty tz qx qy qz qw'")
-        if np.linalg.norm(values[4:]) < 1e-6:
-            raise InputError(path, f"line {lineno}: zero quaternion")
         rows.append(values)
+        linenos.append(lineno)
     data = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
+    data[:, 4:8] = common.unit_quaternions(data[:, 4:8], path, linenos)
     data = data[np.argsort(data[:, 0], kind="stable")]
     poses = np.tile(np.eye(4), (len(data), 1, 1))
     if len(data):

@@ -178,6 +178,13 @@ def _broken_rosbag(box: Box) -> Path:
     return bag
 
 
+def _truncate_png(box: Box) -> Path:
+    scene = box.scene()
+    png = sorted((scene / "rgb").glob("*.png"))[1]
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])
+    return scene
+
+
 def _folder(box: Box) -> Path:
     """An empty folder in the box (not a workspace)."""
     (box.root / "folder").mkdir()
@@ -368,6 +375,8 @@ CASES = [_set(cmd, item) for cmd, items in BAD_SETS.items() for item in items] +
     # --- sources
     Case("ingest-rosbag-yaml", lambda b: ["ingest", _broken_rosbag(b), b.ws, "--format",
                                           "rosbag"], lambda b: ("metadata.yaml",)),
+    Case("ingest-truncated-png", lambda b: ["ingest", _truncate_png(b), b.ws, "--force"],
+         lambda b: (".png", "truncated PNG"), failed="ingest"),
     Case("ingest-missing-src", lambda b: ["ingest", b.root / "nothing", b.ws],
          lambda b: ("nothing",)),
 ]
@@ -514,3 +523,20 @@ def test_a_wrong_structured_checkpoint_is_skipped(shared, tmp_path, capsys):
     assert code == 0, err
     assert "checkpoint has the wrong structure (KeyError" in out
     assert box.manifest()["stages"]["slam"]["status"] == "done"
+
+
+def test_duplicate_timestamps_and_non_unit_quaternions_warn(shared, tmp_path):
+    from pipeline.sources import tum
+    from pipeline.trajectory import read_tum
+
+    box = Box(tmp_path, shared)
+    scene = box.scene()
+    lines = (scene / "rgb.txt").read_text().splitlines()
+    (scene / "rgb.txt").write_text("\n".join(lines + [lines[-1]]) + "\n")
+    with pytest.warns(UserWarning, match="rgb.txt: line .*appears twice"):
+        tum.read_list(scene / "rgb.txt")
+    gt = box.file("gt.txt", "0 0 0 0 0 0 0 2\n1 0 0 0 0 0 0 1\n")
+    for read in (tum.read_groundtruth, read_tum):
+        with pytest.warns(UserWarning, match="gt.txt: 1 quaternion.*line 1.*normalised"):
+            _, poses = read(gt)
+        assert np.allclose(poses[:, :3, :3], np.eye(3))
