@@ -26,6 +26,7 @@ import json
 import os
 import resource
 import shutil
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +78,9 @@ ARTIFACTS: dict[str, dict[str, str]] = {
 }
 
 MANIFEST_VERSION = 1
+
+_HELD: dict[tuple[str, int], int] = {}
+"""(workspace root, thread) -> depth of the workspace locks this process holds."""
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -179,13 +183,22 @@ class Workspace:
             return {"version": MANIFEST_VERSION, "stages": {}}
         try:
             data = json.loads(self.manifest_path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, ValueError) as e:
             raise StageError(f"{self.manifest_path}: unreadable manifest ({e})") from None
-        data.setdefault("stages", {})
+        if isinstance(data, dict):
+            data.setdefault("stages", {})
+        problem = manifest_problem(data)
+        if problem:
+            raise StageError(f"{self.manifest_path}: damaged manifest: {problem}")
         return data
 
     def write_manifest(self, data: dict) -> None:
         atomic_write_text(self.manifest_path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+    def require_existing(self) -> None:
+        """StageError unless this folder is a workspace already (it has a manifest)."""
+        if not self.manifest_path.is_file():
+            raise StageError(f"{self.root}: not a workspace (no {self.manifest_path.name})")
 
     def record(self, stage: str) -> dict | None:
         return self.read_manifest()["stages"].get(stage)
@@ -208,7 +221,29 @@ class Workspace:
     # -- lock ----------------------------------------------------------------------------------
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
-        """Hold the workspace's exclusive lock, or fail at once with WorkspaceLockedError."""
+        """Hold the workspace's exclusive lock, or fail at once with WorkspaceLockedError.
+
+        Re-entrant within a thread: a command holds it around everything it writes, and the
+        stage it runs takes it again. The folder is created here (the lock file lives in it)."""
+        if self.root.exists() and not self.root.is_dir():
+            raise StageError(f"{self.root}: not a workspace folder (a file is in its place)")
+        held = (str(self.root.resolve()), threading.get_ident())
+        if _HELD.get(held):
+            _HELD[held] += 1
+            try:
+                yield
+            finally:
+                _HELD[held] -= 1
+            return
+        with self._flock():
+            _HELD[held] = 1
+            try:
+                yield
+            finally:
+                del _HELD[held]
+
+    @contextlib.contextmanager
+    def _flock(self) -> Iterator[None]:
         self.root.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -256,7 +291,7 @@ class Workspace:
         """Run ``body(tmp_dir, key)`` atomically unless a done record with the same key exists.
 
         ``body`` writes the stage's outputs into ``tmp_dir`` and may return extra plain data to
-        record in the manifest (``result``). The caller holds no lock; this takes it.
+        record in the manifest (``result``). This takes the workspace lock (re-entrant).
         """
         with self.lock():
             key = self.stage_key(stage, config, inputs)
@@ -325,6 +360,37 @@ class Workspace:
                 "error": (rec or {}).get("error", ""),
             })
         return rows
+
+
+STATUSES = ("running", "done", "failed", "stale")
+_RECORD_TYPES = {"key": (str, "string"), "error": (str, "string"), "ended": (str, "string"),
+                 "outputs": (dict, "object"), "inputs": (dict, "object"),
+                 "wall_s": ((int, float), "number")}
+
+
+def manifest_problem(data: Any) -> str | None:
+    """What is wrong with the structure of manifest ``data``, or None: a JSON object whose
+    ``stages`` maps known stage names to records, each with a ``status`` of :data:`STATUSES` and,
+    where present, fields of the types in ``_RECORD_TYPES`` (``outputs``: file names to hashes)."""
+    if not isinstance(data, dict):
+        return f"expected a JSON object, got a {type(data).__name__}"
+    stages = data.get("stages")
+    if not isinstance(stages, dict):
+        return f"'stages' must be an object, got a {type(stages).__name__}"
+    for stage, rec in stages.items():
+        if stage not in STAGES:
+            return f"unknown stage '{stage}'"
+        if not isinstance(rec, dict):
+            return f"stage '{stage}': record must be an object"
+        if rec.get("status") not in STATUSES:
+            return f"stage '{stage}': status must be one of {', '.join(STATUSES)}"
+        for name, (tp, label) in _RECORD_TYPES.items():
+            if name in rec and not isinstance(rec[name], tp):
+                return f"stage '{stage}': '{name}' must be a {label}"
+        if not all(isinstance(k, str) and isinstance(v, str)
+                   for k, v in rec.get("outputs", {}).items()):
+            return f"stage '{stage}': 'outputs' must map file names to hashes"
+    return None
 
 
 def _check_stage(stage: str) -> None:
