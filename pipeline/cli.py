@@ -100,8 +100,8 @@ def ingest(src, ws, fmt, stride, start, end, recipe, sets, force) -> None:
 
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
-              help="Torch device (default: the config's, normally cpu).")
+@click.option("--device", default=None, metavar="cpu|cuda|cuda:N",
+              help="Torch device: cpu, cuda or cuda:N (default: the config's, normally cpu).")
 @recipe_opt
 @set_opt
 @force_opt
@@ -215,8 +215,8 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
               help="First stage to run (default: ingest).")
 @click.option("--to", "stop", default=None, type=click.Choice(STAGES),
               help="Last stage to run (default: eval).")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), default=None,
-              help="Torch device (default: the config's, normally cpu).")
+@click.option("--device", default=None, metavar="cpu|cuda|cuda:N",
+              help="Torch device: cpu, cuda or cuda:N (default: the config's, normally cpu).")
 @click.option("--gt-traj", type=click.Path(path_type=Path), default=None,
               help="Ground-truth trajectory for eval (TUM; default: the scan's).")
 @click.option("--gt-mesh", type=click.Path(path_type=Path), default=None,

@@ -15,6 +15,7 @@ resolved config can be saved and reloaded exactly.
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
@@ -48,6 +49,20 @@ class Range:
         else:
             text = f"<= {self.hi:g}"
         return text + "".join(f" and not {x:g}" for x in self.exclude)
+
+
+@dataclass(frozen=True)
+class Pattern:
+    """The valid values of a string field: a full match of ``regex``, described as ``text``."""
+
+    regex: str
+    text: str
+
+    def allows(self, v: str) -> bool:
+        return re.fullmatch(self.regex, v) is not None
+
+    def describe(self) -> str:
+        return f"one of {self.text}"
 
 
 Pos = Annotated[float, Range(0.0, open_lo=True)]
@@ -416,8 +431,8 @@ class TextureConfig:
 class Config:
     seed: int = 0
     """One seed drives every random choice."""
-    device: Literal["cpu", "cuda"] = "cpu"
-    """Torch device: cpu or cuda."""
+    device: Annotated[str, Pattern(r"cpu|cuda(:[0-9]+)?", "cpu, cuda, cuda:N")] = "cpu"
+    """Torch device: cpu, cuda or cuda:N."""
     ingest: IngestConfig = field(default_factory=IngestConfig)
     volume: VolumeConfig = field(default_factory=VolumeConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
@@ -446,7 +461,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
         return value
     if origin is Annotated:
         value = _coerce(value, tp.__origin__, where)
-        for rng in (m for m in tp.__metadata__ if isinstance(m, Range)):
+        for rng in (m for m in tp.__metadata__ if isinstance(m, (Range, Pattern))):
             if not rng.allows(value):
                 raise ConfigError(f"{where}: must be {rng.describe()}; got {value!r}")
         return value

@@ -264,7 +264,7 @@ CASES = [_set(cmd, item) for cmd, items in BAD_SETS.items() for item in items] +
     Case("texture-size-small", lambda b: ["texture", b.ws, "--size", "4"],
          lambda b: ("texture.size",)),
     Case("slam-device-choice", lambda b: ["slam", b.ws, "--device", "tpu"],
-         lambda b: ("--device",)),
+         lambda b: ("device", "cuda:N")),
     Case("pretrain-encoder-unknown-key", lambda b: ["pretrain-encoder", "--out", b.root / "e.pt",
                                             "--set", "nope=1"], lambda b: ("nope",)),
     Case("pretrain-encoder-binary-recipe", lambda b: ["pretrain-encoder", "--out", b.root / "e.pt",

@@ -79,7 +79,7 @@ def test_saved_config_round_trip_is_exact(tmp_path, name):
     ("mapping.holdout_every=1", "mapping.holdout_every: must be >= 0 and not 1"),
     ("texture.min_cos=2", "texture.min_cos: must be in [-1, 1]"),
     ("ingest.end=-2", "ingest.end: must be >= -1"),
-    ("device=tpu", "device: must be one of cpu, cuda; got 'tpu'"),
+    ("device=tpu", "device: must be one of cpu, cuda, cuda:N; got 'tpu'"),
     ("decoder.point_input=bogus", "decoder.point_input: must be one of none, world, periodic"),
 ])
 def test_out_of_range_and_unknown_choices_name_the_key_and_the_allowed(item, needle):
@@ -106,3 +106,8 @@ def test_a_binary_recipe_is_one_error(tmp_path):
     bad.write_bytes(bytes(range(256)))
     with pytest.raises(RecipeError, match="bin.yaml: cannot parse recipe"):
         load_recipe(str(bad))
+
+
+@pytest.mark.parametrize("device", ["cpu", "cuda", "cuda:0", "cuda:12"])
+def test_every_torch_device_spelling_is_accepted(device):
+    assert load_recipe("base", [f"device={device}"]).device == device
