@@ -38,7 +38,8 @@ COLUMNS = [("case", "case"), ("seed", "seed"), ("frames", "frames"), ("ATE cm", 
            ("ATE sd", "ate_rmse_cm_std"), ("slam ATE cm", "slam_ate_rmse_cm"),
            ("slam ATE sd", "slam_ate_rmse_cm_std"), ("F1 %", "f1"), ("F1 sd", "f1_std"),
            ("acc %", "accuracy"), ("comp %", "completion"), ("acc cm", "accuracy_cm"),
-           ("comp cm", "completion_cm"), ("fps", "average_fps"), ("track fps", "tracking_fps"),
+           ("comp cm", "completion_cm"), ("fps", "average_fps"), ("steady fps", "steady_fps"),
+           ("track fps", "tracking_fps"),
            ("track ms/it", "track_ms_per_iter"), ("map ms/it", "map_ms_per_iter"),
            ("peak RSS MB", "peak_rss_mb"), ("model MB", "model_mb"), ("total s", "total_s")]
 
@@ -65,6 +66,14 @@ def _slam_ate_cm(ws: Workspace, cfg) -> float | None:
     return round(100 * res.rmse, 3)
 
 
+def _slam_profile(ws: Workspace) -> dict:
+    """The slam stage's steady-state rate, ms per frame per hundred frames and profile (ms per
+    frame by section), from its manifest record."""
+    res = (ws.record("slam") or {}).get("result", {})
+    return {k: res.get(k) for k in ("steady_fps", "frame_ms_per_hundred",
+                                    "profile_ms_per_frame")}
+
+
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
     src = source(name, case, cache)
     if src is None:
@@ -87,8 +96,27 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
                                       "map_ms_per_iter", "peak_rss_mb", "peak_gpu_mb",
                                       "model_mb", "device")},
            "stage_wall_s": {k: v["wall_s"] for k, v in run.get("stages", {}).items()},
+           **_slam_profile(ws),
            "not_built": list(chain.not_built), "total_s": round(total, 1)}
     return row
+
+
+def profile_table(rows: list[dict]) -> str:
+    """Where the slam stage's time went: ms per frame by section, and ms per frame per hundred
+    frames (flat cost over a long scan)."""
+    done = [r for r in rows if r.get("profile_ms_per_frame")]
+    if not done:
+        return ""
+    names = list(dict.fromkeys(k for r in done for k in r["profile_ms_per_frame"]))
+    out = ["", "slam stage profile, ms per frame:", "",
+           "| case | seed | steady fps | " + " | ".join(names) + " | ms/frame per 100 frames |",
+           "|" + "---|" * (len(names) + 4)]
+    for r in done:
+        prof = r["profile_ms_per_frame"]
+        out.append(f"| {r['case']} | {r.get('seed', '')} | {r.get('steady_fps')} | "
+                   + " | ".join(str(prof.get(n, "")) for n in names)
+                   + f" | {' '.join(map(str, r.get('frame_ms_per_hundred') or []))} |")
+    return "\n".join(out) + "\n"
 
 
 def table(rows: list[dict]) -> str:
@@ -99,7 +127,7 @@ def table(rows: list[dict]) -> str:
             continue
         out.append("| " + " | ".join("" if r.get(k) is None else str(r[k]) for _, k in COLUMNS)
                    + " |")
-    return "\n".join(out) + "\n"
+    return "\n".join(out) + "\n" + profile_table(rows)
 
 
 def main() -> int:

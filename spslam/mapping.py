@@ -21,6 +21,7 @@ from spslam.geometry import pixel_rays
 from spslam.losses import total_loss
 from spslam.pixeldb import PixelDB
 from spslam.render import render_rays
+from spslam.timing import NULL_TIMERS, Timers
 
 
 @dataclass
@@ -80,18 +81,22 @@ class JointOptimisation:
         return torch.where(self.movable[fidx, None].to(self.fixed.device), self.pose_param[sel],
                            self.fixed[fidx])
 
-    def iteration(self, gen: torch.Generator) -> float | None:
-        """One optimiser step on freshly drawn rays; its loss, or None when no frame has pixels."""
-        fidx, uv, rgb, depth = self.pixeldb.sample(self.frame_ids, self.per_frame, gen)
-        if fidx.numel() == 0:
-            return None
-        ray_poses = self._ray_poses(fidx.cpu())
-        origins, dirs = pixel_rays(uv.to(ray_poses.dtype), self.K, ray_poses)
-        out = render_rays(self.field, origins, dirs, depth, self.cfg, generator=gen)
-        loss, _ = total_loss(out, rgb, depth, self.cfg.loss, self.cfg.volume.truncation)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+    def iteration(self, gen: torch.Generator, timers: Timers = NULL_TIMERS) -> float | None:
+        """One optimiser step on freshly drawn rays; its loss, or None when no frame has pixels.
+        The forward, backward and optimiser times go to ``timers``."""
+        with timers.section("map_forward"):
+            fidx, uv, rgb, depth = self.pixeldb.sample(self.frame_ids, self.per_frame, gen)
+            if fidx.numel() == 0:
+                return None
+            ray_poses = self._ray_poses(fidx.cpu())
+            origins, dirs = pixel_rays(uv.to(ray_poses.dtype), self.K, ray_poses)
+            out = render_rays(self.field, origins, dirs, depth, self.cfg, generator=gen)
+            loss, _ = total_loss(out, rgb, depth, self.cfg.loss, self.cfg.volume.truncation)
+        with timers.section("map_backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with timers.section("map_optimiser"):
+            self.optimizer.step()
         return float(loss.detach())
 
     def write_poses(self, poses: Tensor) -> None:
@@ -121,8 +126,8 @@ class JointOptimisation:
 
 
 def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor, cfg: Config,
-             gen: torch.Generator, iters: int | None = None, optimise_poses: bool = True
-             ) -> MapResult:
+             gen: torch.Generator, iters: int | None = None, optimise_poses: bool = True,
+             timers: Timers = NULL_TIMERS) -> MapResult:
     """Run ``iters`` (default ``cfg.mapping.iters``) joint iterations with a fresh optimiser and
     the mapping learning rates; updates ``poses`` in place.
 
@@ -131,13 +136,14 @@ def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tenso
         poses: (N, 7) all frames' poses; rows ``frame_ids`` are optimised (row 0 stays fixed).
         frame_ids: (F,) int64 selected frame ids, all present in ``pixeldb``.
         K: (3, 3) intrinsics; gen: CPU generator of pixel and sample draws.
+        timers: where each iteration's forward, backward and optimiser times go.
     """
     iters = cfg.mapping.iters if iters is None else iters
     joint = JointOptimisation(field, poses, frame_ids, pixeldb, K, cfg, cfg.mapping.pixels,
                               cfg.mapping, optimise_poses)
     losses = []
     for _ in range(iters):
-        loss = joint.iteration(gen)
+        loss = joint.iteration(gen, timers)
         if loss is None:
             break
         losses.append(loss)

@@ -33,6 +33,7 @@ from spslam.geometry import matrix_to_pose7, pose7_to_matrix
 from spslam.mapping import map_step
 from spslam.pixeldb import PixelDB
 from spslam.selection import covisibility, select_frames, select_keyframes
+from spslam.timing import Timers
 from spslam.tracking import constant_velocity, track_frame
 
 IDENTITY7 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
@@ -52,6 +53,8 @@ class FrameStats:
     voxels: int
     no_depth: bool = False
     """The frame had no valid depth (``slam.min_depth_fraction``): not tracked, not mapped."""
+    frame_ms: float = 0.0
+    """Wall time of the whole step: tracking, encoding, pixel database, selection, mapping."""
 
 
 class SpSlam:
@@ -89,6 +92,7 @@ class SpSlam:
         self.keyframes: list[int] = []
         self.skipped: list[int] = []  # frames without valid depth
         self.stats: list[FrameStats] = []
+        self.timers = Timers()  # wall time per section of the loop (spslam.timing)
 
     @property
     def num_frames(self) -> int:
@@ -103,6 +107,7 @@ class SpSlam:
         """Process the next frame: rgb (H, W, 3) uint8, depth (H, W) float metres (0 invalid),
         gt_pose (4, 4) used only when tracking is disabled."""
         k = self.num_frames
+        t_step = time.perf_counter()
         rgb = rgb.to(self.device)
         depth = depth.to(self.device, torch.float32)
         if not self.has_depth(depth):
@@ -114,15 +119,18 @@ class SpSlam:
         if self.held_out(k):  # tracked only: an empty pixel-database entry, nothing fused
             self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
         else:
-            self.field.integrate(depth, self.K, pose, self.encoder, self.cfg, self.gen)
-            self.pixeldb.add_frame(k, rgb, depth, self.gen)
+            with self.timers.section("encode"):
+                self.field.integrate(depth, self.K, pose, self.encoder, self.cfg, self.gen)
+            with self.timers.section("pixeldb"):
+                self.pixeldb.add_frame(k, rgb, depth, self.gen)
         self._add_covis_points(k)
         if self.cfg.mapping.strategy == "keyframe" and k % self.cfg.mapping.keyframe_every == 0:
             self.keyframes.append(k)
         t1 = time.perf_counter()
         map_iters, map_loss = self._map(k)
-        stats = FrameStats(k, loss, iters, track_ms, map_iters,
-                           (time.perf_counter() - t1) * 1e3, map_loss, self.field.volume.num_voxels)
+        t2 = time.perf_counter()
+        stats = FrameStats(k, loss, iters, track_ms, map_iters, (t2 - t1) * 1e3, map_loss,
+                           self.field.volume.num_voxels, frame_ms=(t2 - t_step) * 1e3)
         self.stats.append(stats)
         return stats
 
@@ -169,7 +177,7 @@ class SpSlam:
         if tc.const_velocity and k >= 2:
             init, iters = constant_velocity(self.poses[k - 2], self.poses[k - 1]), tc.iters
         res = track_frame(self.field, rgb.float() / 255.0, depth, self.K, init, self.cfg, self.gen,
-                          iters=iters)
+                          iters=iters, timers=self.timers)
         return res.pose, res.loss, len(res.losses)
 
     def _add_covis_points(self, k: int) -> None:
@@ -197,18 +205,20 @@ class SpSlam:
         mc = self.cfg.mapping
         if k % mc.every != 0 or mc.iters <= 0 and k > 0:
             return 0, float("nan")
-        covis = self.covisibility(k).cpu()
-        if mc.strategy == "keyframe":
-            ids = select_keyframes(k, torch.tensor(self.keyframes, dtype=torch.int64), covis, mc,
-                                   self.gen)
-        else:
-            ids = select_frames(k, covis, mc, self.gen)
-        if mc.holdout_every > 0 or self.skipped:
-            ids = ids[[not self.held_out(int(i)) and int(i) not in self.skipped for i in ids]]
+        with self.timers.section("selection"):
+            covis = self.covisibility(k).cpu()
+            if mc.strategy == "keyframe":
+                ids = select_keyframes(k, torch.tensor(self.keyframes, dtype=torch.int64), covis,
+                                       mc, self.gen)
+            else:
+                ids = select_frames(k, covis, mc, self.gen)
+            if mc.holdout_every > 0 or self.skipped:
+                ids = ids[[not self.held_out(int(i)) and int(i) not in self.skipped for i in ids]]
         iters = mc.iters_first if k == 0 else mc.iters
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
                        iters=iters,
-                       optimise_poses=self.cfg.tracking.enabled and mc.optimize_poses)
+                       optimise_poses=self.cfg.tracking.enabled and mc.optimize_poses,
+                       timers=self.timers)
         return len(res.losses), (res.losses[-1] if res.losses else float("nan"))
 
     # ---------------------------------------------------------------------------------- state
@@ -225,6 +235,7 @@ class SpSlam:
             "skipped": list(self.skipped),
             "rng": self.gen.get_state(),
             "stats": [vars(s).copy() for s in self.stats],
+            "timers": self.timers.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -237,4 +248,5 @@ class SpSlam:
         self.skipped = list(state.get("skipped", []))
         self.gen.set_state(state["rng"])
         self.stats = [FrameStats(**s) for s in state["stats"]]
+        self.timers.load_state_dict(state.get("timers", {}))
 

@@ -20,6 +20,7 @@ from spslam.config import Config
 from spslam.geometry import matrix_to_pose7, pixel_rays, pose7_to_matrix
 from spslam.losses import total_loss
 from spslam.render import render_rays
+from spslam.timing import NULL_TIMERS, Timers
 
 
 @dataclass
@@ -89,7 +90,8 @@ def frozen(module: torch.nn.Module):
 
 
 def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg: Config,
-                gen: torch.Generator, iters: int | None = None) -> TrackResult:
+                gen: torch.Generator, iters: int | None = None,
+                timers: Timers = NULL_TIMERS) -> TrackResult:
     """Track one frame.
 
     Args:
@@ -97,6 +99,7 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
         rgb: (H, W, 3) float in [0, 1]; depth: (H, W) metres (0 = invalid).
         K: (3, 3); init: (7,) starting pose; gen: CPU generator for pixel and sample draws.
         iters: iterations (default ``cfg.tracking.iters``).
+        timers: where the forward, backward and optimiser times go.
     """
     tc = cfg.tracking
     iters = tc.iters if iters is None else iters
@@ -113,15 +116,18 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
         for it in range(iters):
             if tc.resample and it > 0:
                 uv = sampler.sample(tc.pixels, gen)
-            pose = torch.cat([trans, quat])
-            loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
-            value = float(loss.detach())
+            with timers.section("track_forward"):
+                pose = torch.cat([trans, quat])
+                loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
+                value = float(loss.detach())
             losses.append(value)
             if value < best_loss:
                 best_loss, best_pose = value, pose.detach().clone()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            with timers.section("track_backward"):
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+            with timers.section("track_optimiser"):
+                opt.step()
     q = best_pose[3:] / best_pose[3:].norm()
     best_pose = torch.cat([best_pose[:3], torch.where(q[3] < 0, -q, q)])
     return TrackResult(best_pose, best_loss, losses)

@@ -96,9 +96,10 @@ def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) ->
             bar.update(1)
             done = frame.index + 1
             if done % every == 0 and done < len(reader):
-                save_checkpoint(ckpt_dir, done, {"slam": slam.state_dict(),
-                                                 "timestamps": timestamps},
-                                keep=cfg.slam.keep_checkpoints)
+                with slam.timers.section("checkpoint_io"):
+                    save_checkpoint(ckpt_dir, done, {"slam": slam.state_dict(),
+                                                     "timestamps": timestamps},
+                                    keep=cfg.slam.keep_checkpoints)
     return slam, timestamps
 
 
@@ -146,7 +147,25 @@ def _summary(slam: SpSlam) -> dict:
         "pixeldb_mb": round(slam.pixeldb.nbytes / 1e6, 3),
         "track_ms_per_iter": round(float(np.mean(track)), 2) if track else None,
         "map_ms_per_iter": round(float(np.mean(mapping)), 2) if mapping else None,
+        "frame_ms_per_hundred": _per_hundred([s.frame_ms for s in st]),
+        "steady_fps": _steady_fps([s.frame_ms for s in st]),
+        "profile_ms_per_frame": {k: v["ms_per_frame"]
+                                 for k, v in slam.timers.summary(len(st)).items()},
     }
+
+
+def _steady_fps(ms: list[float], warmup: int = 10) -> float | None:
+    """Frames per second of the loop's steps after the first ``warmup`` frames (frame 0's long
+    first mapping and frame 1's longer tracking left out; reading frames and checkpoints are not
+    in a step: the stage's wall-clock rate is eval's average_fps)."""
+    later = ms[warmup:]
+    return round(1e3 * len(later) / sum(later), 3) if later and sum(later) > 0 else None
+
+
+def _per_hundred(ms: list[float]) -> list[float]:
+    """Mean wall ms per frame over each block of 100 frames (the last block may be shorter):
+    whether the cost per frame stays flat over a long scan."""
+    return [round(float(np.mean(ms[i:i + 100])), 1) for i in range(0, len(ms), 100)]
 
 
 def run(ws: Workspace, cfg: Config, force: bool = False,

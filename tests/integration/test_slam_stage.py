@@ -39,6 +39,12 @@ def test_slam_outputs(tmp_path, capsys):
     rec = json.loads((ws / "manifest.json").read_text())["stages"]["slam"]
     assert rec["status"] == "done" and rec["result"]["frames"] == 8
     assert rec["result"]["voxels"] > 0 and rec["result"]["model_mb"] > 0
+    prof = rec["result"]["profile_ms_per_frame"]
+    for section in ("encode", "pixeldb", "track_forward", "track_backward", "track_optimiser",
+                    "map_forward", "map_backward", "map_optimiser", "selection",
+                    "checkpoint_io"):
+        assert prof[section] > 0, section
+    assert len(rec["result"]["frame_ms_per_hundred"]) == 1
     assert (ws / "slam" / "poses.mcap").stat().st_size > 0
     assert not (ws / "checkpoints" / "slam").exists() or not any((ws / "checkpoints" / "slam").rglob("*.pt"))
     code, out, _ = run_cli(capsys, "slam", ws, *FAST)
