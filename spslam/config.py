@@ -278,6 +278,10 @@ class SlamConfig:
     """Use deterministic algorithms (bitwise reproducible on the CPU)."""
     threads: NonNegInt = 0
     """torch intra-op threads; 0 keeps torch's default."""
+    ray_groups: PosInt = 2
+    """Tracking, mapping and refinement compute each iteration's rays as this many fixed groups,
+    one thread each (:mod:`spslam.raygroups`): the same loss and gradient up to float summation
+    order, and the same bits on any machine for a given value. 1 is the plain computation."""
     min_depth_fraction: Fraction = 0.01
     """A frame with less than this fraction of its pixels within [volume.min_depth,
     volume.max_depth] has no valid depth: tracking and mapping skip it (its pose is the

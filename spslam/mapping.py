@@ -20,7 +20,8 @@ from spslam.config import Config
 from spslam.geometry import pixel_rays
 from spslam.losses import total_loss
 from spslam.pixeldb import PixelDB
-from spslam.render import render_rays
+from spslam.raygroups import grouped_backward
+from spslam.render import ray_samples, render_rays
 from spslam.timing import NULL_TIMERS, Timers
 
 
@@ -84,20 +85,27 @@ class JointOptimisation:
     def iteration(self, gen: torch.Generator, timers: Timers = NULL_TIMERS) -> float | None:
         """One optimiser step on freshly drawn rays; its loss, or None when no frame has pixels.
         The forward, backward and optimiser times go to ``timers``."""
-        with timers.section("map_forward"):
+        with timers.section("map_sample"):
             fidx, uv, rgb, depth = self.pixeldb.sample(self.frame_ids, self.per_frame, gen)
             if fidx.numel() == 0:
                 return None
-            ray_poses = self._ray_poses(fidx.cpu())
-            origins, dirs = pixel_rays(uv.to(ray_poses.dtype), self.K, ray_poses)
-            out = render_rays(self.field, origins, dirs, depth, self.cfg, generator=gen)
-            loss, _ = total_loss(out, rgb, depth, self.cfg.loss, self.cfg.volume.truncation)
-        with timers.section("map_backward"):
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            fidx = fidx.cpu()
+            z = ray_samples(depth, self.cfg, gen)
+
+        def loss_fn(lo: int, hi: int) -> Tensor:
+            ray_poses = self._ray_poses(fidx[lo:hi])
+            origins, dirs = pixel_rays(uv[lo:hi].to(ray_poses.dtype), self.K, ray_poses)
+            out = render_rays(self.field, origins, dirs, depth[lo:hi], self.cfg, z=z[lo:hi])
+            return total_loss(out, rgb[lo:hi], depth[lo:hi], self.cfg.loss,
+                              self.cfg.volume.truncation)[0]
+
+        self.optimizer.zero_grad(set_to_none=True)
+        params = [p for g in self.optimizer.param_groups for p in g["params"] if p.requires_grad]
+        loss = grouped_backward(fidx.numel(), self.cfg.slam.ray_groups, loss_fn, params, timers,
+                                "map")
         with timers.section("map_optimiser"):
             self.optimizer.step()
-        return float(loss.detach())
+        return float(loss)
 
     def write_poses(self, poses: Tensor) -> None:
         """Copy the optimised poses, quaternions normalised (qw >= 0), into rows ``frame_ids`` of

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from .config import Config
 
-__all__ = ["sample_along_rays", "bell_weights", "render_rays"]
+__all__ = ["sample_along_rays", "ray_samples", "bell_weights", "render_rays"]
 
 
 def _stratified(lo: Tensor, hi: Tensor, n: int, generator: torch.Generator | None) -> Tensor:
@@ -92,8 +92,17 @@ def bell_weights(tsdf: Tensor, z: Tensor, tr: float) -> Tensor:
     return w / (w.sum(dim=1, keepdim=True) + 1e-8)
 
 
+def ray_samples(depth: Tensor, cfg: Config, generator: torch.Generator | None = None) -> Tensor:
+    """The depth-guided samples (N, S) of rays with observed depth (N,) at the config's counts and
+    interval (:func:`sample_along_rays`)."""
+    r = cfg.render
+    return sample_along_rays(depth.detach(), r.n_uniform, r.n_surface, r.near_factor,
+                             r.far_factor, cfg.volume.truncation, generator)
+
+
 def render_rays(field, origins: Tensor, dirs: Tensor, depth: Tensor, cfg: Config,
-                generator: torch.Generator | None = None) -> dict[str, Tensor]:
+                generator: torch.Generator | None = None, z: Tensor | None = None
+                ) -> dict[str, Tensor]:
     """Render colour and depth of rays guided by their observed depth.
 
     Args:
@@ -102,6 +111,7 @@ def render_rays(field, origins: Tensor, dirs: Tensor, depth: Tensor, cfg: Config
         depth: (N,) observed depth D.
         cfg: the config (``cfg.render`` sample counts and interval, ``cfg.volume.truncation``).
         generator: jitter of the stratified samples; None for bin midpoints.
+        z: (N, S) sample depths drawn beforehand (:func:`ray_samples`); then no draw here.
     Returns:
         dict with rgb (N, 3), depth (N,), tsdf (N, S), z (N, S), weights (N, S), valid (N, S).
     """
@@ -111,8 +121,7 @@ def render_rays(field, origins: Tensor, dirs: Tensor, depth: Tensor, cfg: Config
     if depth.shape != origins.shape[:1]:
         raise ValueError(f"depth must have shape ({origins.shape[0]},), got {tuple(depth.shape)}")
     r, tr = cfg.render, cfg.volume.truncation
-    z = sample_along_rays(depth.detach(), r.n_uniform, r.n_surface, r.near_factor, r.far_factor,
-                          tr, generator).to(dirs.dtype)
+    z = (ray_samples(depth, cfg, generator) if z is None else z).to(dirs.dtype)
     pts = origins[:, None, :] + z[..., None] * dirs[:, None, :]
     n, s = z.shape
     tsdf, valid = field.geometry(pts.reshape(-1, 3))

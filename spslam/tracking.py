@@ -19,7 +19,8 @@ from torch import Tensor
 from spslam.config import Config
 from spslam.geometry import matrix_to_pose7, pixel_rays, pose7_to_matrix
 from spslam.losses import total_loss
-from spslam.render import render_rays
+from spslam.raygroups import grouped_backward
+from spslam.render import ray_samples, render_rays
 from spslam.timing import NULL_TIMERS, Timers
 
 
@@ -62,15 +63,16 @@ class PixelSampler:
 
 
 def frame_loss(field, uv: Tensor, pose: Tensor, K: Tensor, rgb: Tensor, depth: Tensor,
-               cfg: Config, gen: torch.Generator | None) -> Tensor:
+               cfg: Config, gen: torch.Generator | None, z: Tensor | None = None) -> Tensor:
     """Loss of rendering pixels ``uv`` of a frame from ``pose`` (one (7,) or one per pixel).
 
-    rgb (H, W, 3) float in [0, 1] and depth (H, W) metres are the frame's images.
+    rgb (H, W, 3) float in [0, 1] and depth (H, W) metres are the frame's images; ``z`` the
+    rays' samples when drawn beforehand (:func:`spslam.render.ray_samples`), else ``gen`` draws.
     """
     u, v = uv[:, 0], uv[:, 1]
     origins, dirs = pixel_rays(uv.to(pose.dtype), K, pose)
     d_gt = depth[v, u]
-    out = render_rays(field, origins, dirs, d_gt, cfg, generator=gen)
+    out = render_rays(field, origins, dirs, d_gt, cfg, generator=gen, z=z)
     loss, _ = total_loss(out, rgb[v, u], d_gt, cfg.loss, cfg.volume.truncation)
     return loss
 
@@ -116,16 +118,19 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
         for it in range(iters):
             if tc.resample and it > 0:
                 uv = sampler.sample(tc.pixels, gen)
-            with timers.section("track_forward"):
-                pose = torch.cat([trans, quat])
-                loss = frame_loss(field, uv, pose, K, rgb, depth, cfg, gen)
-                value = float(loss.detach())
+            z = ray_samples(depth[uv[:, 1], uv[:, 0]], cfg, gen)
+
+            def loss_fn(lo: int, hi: int) -> Tensor:
+                return frame_loss(field, uv[lo:hi], torch.cat([trans, quat]), K, rgb, depth, cfg,
+                                  None, z=z[lo:hi])
+
+            pose = torch.cat([trans, quat]).detach()
+            opt.zero_grad(set_to_none=True)
+            value = float(grouped_backward(uv.shape[0], cfg.slam.ray_groups, loss_fn,
+                                           [trans, quat], timers, "track"))
             losses.append(value)
             if value < best_loss:
-                best_loss, best_pose = value, pose.detach().clone()
-            with timers.section("track_backward"):
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
+                best_loss, best_pose = value, pose.clone()
             with timers.section("track_optimiser"):
                 opt.step()
     q = best_pose[3:] / best_pose[3:].norm()

@@ -30,6 +30,8 @@ Conventions:
 
 from __future__ import annotations
 
+import threading
+
 import torch
 from torch import Tensor, nn
 
@@ -40,6 +42,10 @@ from .voxel_index import VoxelIndex, complete_voxels
 
 __all__ = ["CORNER_OFFSETS", "pack_coords", "unpack_keys", "dilate_keys", "point_voxels",
            "SparseVolume"]
+
+_INDEX_LOCK = threading.Lock()
+"""Serialises building and extending voxel indices (a module lock: volumes stay copyable)."""
+
 
 def point_voxels(points: Tensor, voxel_size: float) -> tuple[Tensor, Tensor, Tensor]:
     """Enclosing voxel of each point.
@@ -258,6 +264,10 @@ class SparseVolume(nn.Module):
         the same rows, and a voxel completed by a growth has one of the appended corners. Only the
         voxels around those corners are checked and added; the set equals a full rebuild's.
         """
+        with _INDEX_LOCK:  # queries of concurrent ray groups (spslam.raygroups)
+            return self._update_voxel_index()
+
+    def _update_voxel_index(self) -> VoxelIndex:
         if self._vox is None:
             self._pending = []
             self._vox = VoxelIndex(self.keys.device)

@@ -8,6 +8,7 @@ stderr line naming the file or config key and the problem, no traceback, the man
 
 from __future__ import annotations
 
+import csv
 import io
 import json
 import os
@@ -489,9 +490,9 @@ def test_frames_without_depth_are_skipped_and_counted(shared, tmp_path, capsys):
     assert "frame 1 has no valid depth" in out
     rec = box.manifest()["stages"]["slam"]
     assert rec["status"] == "done" and rec["result"]["frames_no_depth"] == 1
-    rows = (box.ws / "slam" / "frames.csv").read_text().splitlines()
-    assert rows[0].split(",")[-2:] == ["no_depth", "timestamp"]
-    assert [r.split(",")[-2] for r in rows[1:]] == ["False", "True", "False"]
+    with open(box.ws / "slam" / "frames.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["no_depth"] for r in rows] == ["False", "True", "False"]
 
 
 def test_under_half_with_depth_fails_slam(shared, tmp_path, capsys):
