@@ -48,10 +48,11 @@ def _bounds(n: int, groups: int) -> list[tuple[int, int]]:
 
 def grouped_backward(n_rays: int, groups: int, loss_fn: Callable[[int, int], Tensor],
                      params: Sequence[Tensor], timers: Timers = NULL_TIMERS,
-                     prefix: str = "map") -> Tensor:
+                     prefix: str = "map", backward: bool = True) -> Tensor:
     """Loss of ``n_rays`` rays as the weighted sum of ``loss_fn(lo, hi)`` (the mean loss of rays
     ``lo:hi``) over ``groups`` contiguous groups, and its gradient w.r.t. ``params`` written to
-    their ``.grad`` (replacing it; zeros for a parameter the loss does not reach).
+    their ``.grad`` (replacing it; zeros for a parameter the loss does not reach). With
+    ``backward=False`` only the loss, computed without a graph (the same value).
 
     The forward and backward wall time go to ``timers`` as ``<prefix>_forward`` and
     ``<prefix>_backward`` (the section's wall time split in the proportion of the groups' own
@@ -66,9 +67,11 @@ def grouped_backward(n_rays: int, groups: int, loss_fn: Callable[[int, int], Ten
     def work(span: tuple[int, int]):
         lo, hi = span
         t0 = time.perf_counter()
-        loss = loss_fn(lo, hi) * ((hi - lo) / n_rays)
+        with torch.set_grad_enabled(backward and torch.is_grad_enabled()):
+            loss = loss_fn(lo, hi) * ((hi - lo) / n_rays)
         t1 = time.perf_counter()
-        grads = torch.autograd.grad(loss, params, allow_unused=True) if params else ()
+        grads = torch.autograd.grad(loss, params, allow_unused=True) if params and backward \
+            else ()
         return loss.detach(), grads, t1 - t0, time.perf_counter() - t1
 
     threads = torch.get_num_threads()
@@ -91,6 +94,8 @@ def grouped_backward(n_rays: int, groups: int, loss_fn: Callable[[int, int], Ten
     total = results[0][0]
     for r in results[1:]:
         total = total + r[0]
+    if not backward:
+        return total
     for i, p in enumerate(params):
         g = None
         for r in results:

@@ -4,7 +4,8 @@ The pose is a 7-vector (tx, ty, tz, qx, qy, qz, qw) (see :mod:`spslam.geometry`)
 Adam, separate learning rates for the quaternion and the translation, on ``Mt`` random pixels
 with valid depth: one batch per frame by default, a new batch every iteration with
 ``tracking.resample`` (the paper). The pose of minimum loss over the iterations is kept (the loss
-at iteration i is that of the pose before step i, so the initial pose is a candidate too). Only the
+at iteration i is that of the pose before step i, so the initial pose is a candidate too; the
+last iteration takes no backward pass or step, whose pose would never be a candidate). Only the
 pose receives gradients: the map is frozen.
 """
 
@@ -125,14 +126,16 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
                                   None, z=z[lo:hi])
 
             pose = torch.cat([trans, quat]).detach()
+            last = it == iters - 1  # the pose a last step would give is never a candidate
             opt.zero_grad(set_to_none=True)
             value = float(grouped_backward(uv.shape[0], cfg.slam.ray_groups, loss_fn,
-                                           [trans, quat], timers, "track"))
+                                           [trans, quat], timers, "track", backward=not last))
             losses.append(value)
             if value < best_loss:
                 best_loss, best_pose = value, pose.clone()
-            with timers.section("track_optimiser"):
-                opt.step()
+            if not last:
+                with timers.section("track_optimiser"):
+                    opt.step()
     q = best_pose[3:] / best_pose[3:].norm()
     best_pose = torch.cat([best_pose[:3], torch.where(q[3] < 0, -q, q)])
     return TrackResult(best_pose, best_loss, losses)
