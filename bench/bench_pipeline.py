@@ -26,7 +26,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from benchlib import bench_main, source  # noqa: E402
+from benchlib import bench_main, profile_table, source  # noqa: E402
 
 from pipeline.recipes import load_recipe  # noqa: E402
 from pipeline.runner import run_chain  # noqa: E402
@@ -99,24 +99,6 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
            **_slam_profile(ws),
            "not_built": list(chain.not_built), "total_s": round(total, 1)}
     return row
-
-
-def profile_table(rows: list[dict]) -> str:
-    """Where the slam stage's time went: ms per frame by section, and ms per frame per hundred
-    frames (flat cost over a long scan)."""
-    done = [r for r in rows if r.get("profile_ms_per_frame")]
-    if not done:
-        return ""
-    names = list(dict.fromkeys(k for r in done for k in r["profile_ms_per_frame"]))
-    out = ["", "slam stage profile, ms per frame:", "",
-           "| case | seed | steady fps | " + " | ".join(names) + " | ms/frame per 100 frames |",
-           "|" + "---|" * (len(names) + 4)]
-    for r in done:
-        prof = r["profile_ms_per_frame"]
-        out.append(f"| {r['case']} | {r.get('seed', '')} | {r.get('steady_fps')} | "
-                   + " | ".join(str(prof.get(n, "")) for n in names)
-                   + f" | {' '.join(map(str, r.get('frame_ms_per_hundred') or []))} |")
-    return "\n".join(out) + "\n"
 
 
 def table(rows: list[dict]) -> str:

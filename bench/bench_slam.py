@@ -29,7 +29,7 @@ from spslam.metrics import ate  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 
-from benchlib import bench_main, ingested  # noqa: E402
+from benchlib import bench_main, ingested, profile_table  # noqa: E402
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
@@ -53,17 +53,19 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
         "fps": round(res.frames / wall, 3), "wall_s": round(wall, 1),
         "track_ms_per_iter": s.get("track_ms_per_iter"), "map_ms_per_iter": s.get("map_ms_per_iter"),
         "voxels": s.get("voxels"), "model_mb": s.get("model_mb"), "pixeldb_mb": s.get("pixeldb_mb"),
+        "steady_fps": s.get("steady_fps"), "frame_ms_per_hundred": s.get("frame_ms_per_hundred"),
+        "profile_ms_per_frame": s.get("profile_ms_per_frame"),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
 
 
 def _table(rows: list[dict]) -> str:
-    cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "fps",
+    cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "fps", "steady_fps",
             "track_ms_per_iter", "map_ms_per_iter", "voxels", "model_mb", "peak_rss_mb"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join(str(r.get(c, r.get("skipped", ""))) for c in cols) + " |")
-    return "\n".join(out) + "\n"
+    return "\n".join(out) + "\n" + profile_table(rows)
 
 
 def main() -> int:

@@ -15,6 +15,7 @@ from pipeline.recipes import load_recipe
 from pipeline.stages import ingest
 from pipeline.synth import SynthOptions, generate
 from pipeline.workspace import Workspace
+from spslam.timing import SECTIONS
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
@@ -30,6 +31,9 @@ def cases(quick: bool) -> dict[str, dict]:
                   "recipe": "synthetic"},
         "7scenes-redkitchen": {"source": SHARED / "7scenes-redkitchen-150-199",
                                "recipe": "7scenes"},
+        # the one long real recording (723 frames, fast rotation): drift, and whether the cost
+        # per frame and the memory stay flat over a long scan
+        "tum-rpy": {"source": SHARED / "rgbd_dataset_freiburg1_rpy", "recipe": "tum"},
     }
 
 
@@ -54,6 +58,25 @@ def ingested(name: str, case: dict, sets: list[str], cache: Path, work: Path):
     cfg = load_recipe(case["recipe"], sets)
     ingest.run(ws, cfg, src, log=lambda m: None)
     return ws, cfg
+
+
+def profile_table(rows: list[dict]) -> str:
+    """Where the slam stage's time went: ms per frame by section, and ms per frame per hundred
+    frames (flat cost over a long scan)."""
+    done = [r for r in rows if r.get("profile_ms_per_frame")]
+    if not done:
+        return ""
+    seen = {k for r in done for k in r["profile_ms_per_frame"]}
+    names = [n for n in SECTIONS if n in seen] + sorted(seen - set(SECTIONS))
+    out = ["", "slam stage profile, ms per frame:", "",
+           "| case | seed | steady fps | " + " | ".join(names) + " | ms/frame per 100 frames |",
+           "|" + "---|" * (len(names) + 4)]
+    for r in done:
+        prof = r["profile_ms_per_frame"]
+        out.append(f"| {r['case']} | {r.get('seed', '')} | {r.get('steady_fps')} | "
+                   + " | ".join(str(prof.get(n, "")) for n in names)
+                   + f" | {' '.join(map(str, r.get('frame_ms_per_hundred') or []))} |")
+    return "\n".join(out) + "\n"
 
 
 def _seed_list(text: str) -> list[int]:
