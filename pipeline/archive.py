@@ -24,9 +24,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.archive_io import MAX_MEMBER_BYTES, name_problem, read_archive, write_archive_file
+from pipeline.code_version import code_version
 from pipeline.errors import ArchiveError, StageError
 from pipeline.provenance import package_versions
-from pipeline.workspace import STAGES, Workspace, code_version, manifest_problem, sha256_file
+from pipeline.workspace import STAGES, Workspace, manifest_problem, sha256_file
 
 SUMS = "SHA256SUMS"
 MANIFEST = "manifest.json"

@@ -8,7 +8,8 @@ import platform
 import sys
 from pathlib import Path
 
-from pipeline.workspace import ARTIFACTS, code_version
+from pipeline.code_version import code_version
+from pipeline.workspace import ARTIFACTS
 
 PACKAGES = ("torch", "numpy", "scipy", "open3d-cpu", "open3d", "mcap", "mcap-protobuf-support",
             "foxglove-schemas-protobuf", "protobuf", "opencv-python-headless", "trimesh",
@@ -38,7 +39,7 @@ def provenance(stage: str, config: dict, inputs: dict, key: str, extra: dict | N
     return {
         "stage": stage,
         "key": key,
-        "code_version": code_version(),
+        "code_version": code_version(stage),
         "python": sys.version.split()[0],
         "platform": platform.platform(),
         "packages": package_versions(),

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+from pipeline.code_version import code_version
 from pipeline.errors import StageError, WorkspaceLockedError
 
 STAGES = ("ingest", "slam", "refine", "mesh", "texture", "eval")
@@ -104,19 +105,6 @@ def hash_tree(root: Path) -> dict[str, str]:
         for p in sorted(root.rglob("*"))
         if p.is_file()
     }
-
-
-def code_version() -> str:
-    """Project version plus a hash of the package sources: a code change reruns stages."""
-    from pipeline import __version__
-
-    h = hashlib.sha256()
-    for pkg in ("pipeline", "spslam"):
-        base = Path(__file__).resolve().parents[1] / pkg
-        for p in sorted(base.rglob("*.py")):
-            h.update(p.relative_to(base).as_posix().encode())
-            h.update(p.read_bytes())
-    return f"{__version__}+{h.hexdigest()[:12]}"
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -274,9 +262,10 @@ class Workspace:
 
     # -- stage execution ---------------------------------------------------------------------
     def stage_key(self, stage: str, config: Any, inputs: dict[str, str]) -> str:
-        """Hash of the stage's resolved config, its inputs' hashes and the code version."""
+        """Hash of the stage's resolved config, its inputs' hashes and its code version (the
+        sources it runs: :func:`pipeline.code_version.code_version`)."""
         return sha256_json(
-            {"stage": stage, "config": config, "inputs": inputs, "code": code_version()}
+            {"stage": stage, "config": config, "inputs": inputs, "code": code_version(stage)}
         )
 
     def run_stage(
@@ -307,7 +296,7 @@ class Workspace:
             shutil.rmtree(stale, ignore_errors=True)
         tmp = self._tmp_dir(stage)
         tmp.mkdir(parents=True)
-        rec = {"status": "running", "key": key, "inputs": inputs, "code": code_version(),
+        rec = {"status": "running", "key": key, "inputs": inputs, "code": code_version(stage),
                "pid": os.getpid(), "started": _now()}
         self._update_record(stage, rec)
         t0, c0 = time.perf_counter(), _cpu_seconds()

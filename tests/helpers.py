@@ -28,6 +28,21 @@ def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 4
     return dst
 
 
+def copy_sources(dest: Path, edit: str | None = None) -> Path:
+    """A copy of the ``pipeline`` and ``spslam`` sources under ``dest`` (for code-version tests,
+    which never touch the real tree), with a comment appended to the file ``edit`` (relative)."""
+    from pipeline.code_version import PACKAGES, PROJECT_ROOT
+
+    for pkg in PACKAGES:
+        shutil.copytree(PROJECT_ROOT / pkg, dest / pkg,
+                        ignore=shutil.ignore_patterns("__pycache__", "weights"))
+    if edit is not None:
+        path = dest / edit
+        comment = "/* an edit */" if path.suffix == ".c" else "# an edit"
+        path.write_text(path.read_text() + f"\n{comment}\n")
+    return dest
+
+
 def run_cli(capsys, *args) -> tuple[int, str, str]:
     """Run ``spslam-pipeline ARGS`` in-process; return (exit code, stdout, stderr)."""
     code = 0

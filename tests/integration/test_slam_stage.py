@@ -9,7 +9,8 @@ import torch
 from pipeline.checkpoints import list_checkpoints
 from pipeline.mcap_io import ScanReader
 from pipeline.trajectory import read_tum
-from tests.helpers import assert_one_line_error, kill_cli_when, run_cli, tiny_scene
+from tests.helpers import (assert_one_line_error, copy_sources, kill_cli_when, run_cli,
+                           tiny_scene)
 
 FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
         "--set", "tracking.pixels=128", "--set", "mapping.pixels=256",
@@ -49,6 +50,25 @@ def test_slam_outputs(tmp_path, capsys):
     assert not (ws / "checkpoints" / "slam").exists() or not any((ws / "checkpoints" / "slam").rglob("*.pt"))
     code, out, _ = run_cli(capsys, "slam", ws, *FAST)
     assert code == 0 and "up to date" in out
+
+
+def test_slam_reruns_for_its_own_code_only(tmp_path, capsys, monkeypatch):
+    """A report.py edit leaves a done slam pass current; a render.py edit reruns it (the code
+    version is read from copies of the tree, never from an edited real one)."""
+    from pipeline import code_version
+
+    _, ws = _ingested(tmp_path, capsys, frames=2)
+    code, _, err = run_cli(capsys, "slam", ws, *FAST)
+    assert code == 0, err
+    monkeypatch.setattr(code_version, "PROJECT_ROOT",
+                        copy_sources(tmp_path / "src-a", edit="pipeline/report.py"))
+    code, out, err = run_cli(capsys, "slam", ws, *FAST)
+    assert code == 0 and "up to date" in out, err
+    monkeypatch.setattr(code_version, "PROJECT_ROOT",
+                        copy_sources(tmp_path / "src-b", edit="spslam/render.py"))
+    code, out, err = run_cli(capsys, "slam", ws, *FAST)
+    assert code == 0 and "up to date" not in out, err
+    assert json.loads((ws / "manifest.json").read_text())["stages"]["slam"]["status"] == "done"
 
 
 def test_slam_without_ingest_is_one_line(tmp_path, capsys):
