@@ -17,8 +17,8 @@ from pipeline.workspace import STAGES, Workspace, atomic_write_text
 _DEBUG = {"on": False}
 
 recipe_opt = click.option("--recipe", "-r", default=None,
-                          help="Recipe name (recipes/NAME.yaml) or path. Default: the workspace's "
-                               "saved config, else base.")
+                          help="Recipe name (pipeline/recipes/NAME.yaml) or path. Default: the "
+                               "workspace's saved config, else base.")
 set_opt = click.option("--set", "sets", multiple=True, metavar="KEY=VALUE",
                        help="Override a config value, e.g. --set tracking.iters=4 (repeatable).")
 force_opt = click.option("--force", is_flag=True, help="Rerun even if the stage is up to date.")
@@ -255,8 +255,8 @@ def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, recipe, sets, force) -
               help="Output weights file (.pt); NAME.json, NAME_loss.json and NAME_loss.png go "
                    "beside it.")
 @click.option("--recipe", "-r", default=None, type=click.Path(path_type=Path),
-              help="Pretraining recipe (default: recipes/pretrain/encoder.yaml, the shipped "
-                   "weights' recipe).")
+              help="Pretraining recipe (default: pipeline/recipes/pretrain/encoder.yaml, the "
+                   "shipped weights' recipe).")
 @set_opt
 def pretrain_encoder(out: Path, recipe: Path | None, sets) -> None:
     """Pretrain the point encoder on procedural shapes (seeded, deterministic on the CPU)."""

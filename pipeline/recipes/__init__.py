@@ -1,5 +1,8 @@
 """YAML recipes with inheritance, loaded into the frozen :class:`spslam.config.Config`.
 
+The recipes live beside this module (``pipeline/recipes/NAME.yaml``, and the encoder pretraining
+recipe in ``pretrain/``), so an installed package (``pip install .``, a wheel) carries them.
+
 A recipe is a YAML mapping. ``inherit: NAME`` (a recipe name or a path relative to the file) pulls in
 another recipe first; the child's keys override its parent's, deeply. ``--set a.b=c`` overrides come
 last; their values are parsed as YAML scalars. Recipes are read with ``yaml.safe_load`` only.
@@ -14,11 +17,12 @@ import yaml
 from pipeline.errors import RecipeError
 from spslam.config import Config, ConfigError, from_dict, to_dict
 
-RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
+RECIPES_DIR = Path(__file__).resolve().parent
+"""The shipped recipes: this package's folder."""
 
 
 def recipe_path(name_or_path: str) -> Path:
-    """A recipe file: an existing path, or a name in the project's ``recipes/`` folder."""
+    """A recipe file: an existing path, or the name of a shipped recipe (:data:`RECIPES_DIR`)."""
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") and p.exists():
         return p
