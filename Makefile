@@ -22,10 +22,12 @@ $(BIN)/spslam-pipeline: pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	@touch $@
 
-test:
+# test and demo build the environment first when it is missing (a fresh clone needs no
+# `make install` before them); an existing one is reused unless pyproject.toml changed.
+test: install
 	$(BIN)/pytest -q
 
-demo:
+demo: install
 	@[ -d demo/scene ] || $(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240
 	$(BIN)/spslam-pipeline run demo/scene demo/ws --recipe synthetic --gt-mesh demo/scene/mesh.ply
 	$(BIN)/spslam-pipeline status demo/ws
