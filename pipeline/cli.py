@@ -3,7 +3,9 @@ one stage function; user errors print as one line with exit code 2 (tracebacks w
 
 from __future__ import annotations
 
+import functools
 import sys
+import typing
 import warnings
 from pathlib import Path
 
@@ -13,8 +15,22 @@ from pipeline.errors import PipelineError
 from pipeline.progress import stage_logger
 from pipeline.recipes import dump_config, load_recipe, load_saved
 from pipeline.workspace import STAGES, Workspace, atomic_write_text
+from spslam.config import Config
 
 _DEBUG = {"on": False}
+
+
+def _default(key: str):
+    """The default of config key ``a.b`` (the dataclasses', which the base recipe spells out),
+    for option help: never restated by hand."""
+    return functools.reduce(getattr, key.split("."), Config())
+
+
+def _choices(key: str) -> click.Choice:
+    """The values of the ``Literal`` config field ``section.name``, as a Click choice."""
+    section, name = key.split(".")
+    hints = typing.get_type_hints(type(getattr(Config(), section)))
+    return click.Choice(typing.get_args(hints[name]))
 
 recipe_opt = click.option("--recipe", "-r", default=None,
                           help="Recipe name (pipeline/recipes/NAME.yaml) or path. Default: the "
@@ -78,10 +94,9 @@ def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: in
 @cli.command()
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("ws", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", default=None,
-              type=click.Choice(["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd",
-                                 "redwood", "rosbag"]),
-              help="Source layout (default: the recipe's, normally auto-detect).")
+@click.option("--format", "fmt", default=None, type=_choices("ingest.format"),
+              help=f"Source layout (default: the recipe's, {_default('ingest.format')} in the base "
+                   "recipe: detected from the files).")
 @click.option("--stride", type=int, default=None, help="Keep every N-th frame.")
 @click.option("--start", type=int, default=None, help="First frame to keep.")
 @click.option("--end", type=int, default=None, help="One past the last frame to keep.")
@@ -101,7 +116,8 @@ def ingest(src, ws, fmt, stride, start, end, recipe, sets, force) -> None:
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
 @click.option("--device", default=None, metavar="cpu|cuda|cuda:N",
-              help="Torch device: cpu, cuda or cuda:N (default: the config's, normally cpu).")
+              help=f"Torch device: cpu, cuda or cuda:N (default: the config's, {_default('device')} "
+                   "in the base recipe).")
 @recipe_opt
 @set_opt
 @force_opt
@@ -117,8 +133,8 @@ def slam(ws, device, recipe, sets, force) -> None:
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
 @click.option("--iters", type=int, default=None,
-              help="Refinement iterations K (default: the config's, 200); 0 passes the slam "
-                   "outputs through unchanged.")
+              help=f"Refinement iterations K (default: the config's, {_default('refine.iters')} "
+                   "in the base recipe); 0 passes the slam outputs through unchanged.")
 @recipe_opt
 @set_opt
 @force_opt
@@ -135,14 +151,16 @@ def refine(ws, iters, recipe, sets, force) -> None:
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
 @click.option("--step", type=float, default=None,
-              help="Marching-cubes grid step in metres (default: the config's, 0.02).")
-@click.option("--cull", type=click.Choice(["frustum", "frustum+depth"]), default=None,
-              help="Culling rule (default: the config's, frustum+depth).")
+              help=f"Marching-cubes grid step in metres (default: the config's, "
+                   f"{_default('mesh.step')} in the base recipe).")
+@click.option("--cull", type=_choices("mesh.cull"), default=None,
+              help=f"Culling rule (default: the config's, {_default('mesh.cull')} in the base "
+                   "recipe).")
 @recipe_opt
 @set_opt
 @force_opt
 def mesh(ws, step, cull, recipe, sets, force) -> None:
-    """Extract, cull and clean WS's mesh from the slam stage's scene model."""
+    """Extract, cull and clean WS's mesh from the scene model (refine's when done, else slam's)."""
     from pipeline.stages import mesh as stage
 
     extra = tuple(f"mesh.{k}={v}" for k, v in (("step", step), ("cull", cull)) if v is not None)
@@ -153,10 +171,11 @@ def mesh(ws, step, cull, recipe, sets, force) -> None:
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
 @click.option("--size", type=int, default=None,
-              help="Texture atlas width and height in texels (default: the config's, 2048).")
-@click.option("--mode", type=click.Choice(["field", "photometric"]), default=None,
-              help="Texel colours from the colour field, or projected from the input frames "
-                   "(default: the config's, field).")
+              help=f"Texture atlas width and height in texels (default: the config's, "
+                   f"{_default('texture.size')} in the base recipe).")
+@click.option("--mode", type=_choices("texture.mode"), default=None,
+              help=f"Texel colours from the colour field, or projected from the input frames "
+                   f"(default: the config's, {_default('texture.mode')} in the base recipe).")
 @recipe_opt
 @set_opt
 @force_opt
@@ -182,8 +201,9 @@ def texture(ws, size, mode, recipe, sets, force) -> None:
               help="External mode: the reconstructed mesh of any system.")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="External mode: the output folder (replaced atomically).")
-@click.option("--align", type=click.Choice(["se3", "sim3", "none"]), default=None,
-              help="Trajectory alignment before ATE (default: the config's, normally se3).")
+@click.option("--align", type=_choices("eval.align"), default=None,
+              help=f"Trajectory alignment before ATE (default: the config's, "
+                   f"{_default('eval.align')} in the base recipe).")
 @recipe_opt
 @set_opt
 @force_opt
@@ -216,7 +236,8 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
 @click.option("--to", "stop", default=None, type=click.Choice(STAGES),
               help="Last stage to run (default: eval).")
 @click.option("--device", default=None, metavar="cpu|cuda|cuda:N",
-              help="Torch device: cpu, cuda or cuda:N (default: the config's, normally cpu).")
+              help=f"Torch device: cpu, cuda or cuda:N (default: the config's, {_default('device')} "
+                   "in the base recipe).")
 @click.option("--gt-traj", type=click.Path(path_type=Path), default=None,
               help="Ground-truth trajectory for eval (TUM; default: the scan's).")
 @click.option("--gt-mesh", type=click.Path(path_type=Path), default=None,

@@ -1,7 +1,8 @@
 """Run metrics of a workspace: time and memory per stage (from the manifest), per-iteration costs
 and frame rates (from the slam stage's ``frames.csv``), and the size of the scene model.
 
-All functions are pure: they read the plain data they are given and return plain data.
+:func:`read_frame_rows` reads ``frames.csv``; the other functions read only the plain data they
+are given and return plain data.
 """
 
 from __future__ import annotations

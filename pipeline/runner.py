@@ -48,8 +48,9 @@ def _eval(ws, cfg, src, force, log, gt_traj=None, gt_mesh=None, **_):
 
 
 # Stage name -> callable(ws, cfg, src, force, log, **extra); extra holds the eval stage's
-# ground-truth options (gt_traj, gt_mesh), ignored by the other stages. A stage not listed here
-# is not built yet and is skipped by the chain with a note.
+# ground-truth options (gt_traj, gt_mesh), ignored by the other stages. Every stage of STAGES is
+# listed; run_chain skips a name without a runner with a note (ChainResult.not_built), which a
+# stage added to STAGES before its module would meet.
 STAGE_RUNNERS: dict[str, Callable] = {
     "ingest": _ingest,
     "slam": _slam,

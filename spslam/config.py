@@ -1,8 +1,8 @@
 """Typed configuration for SP-SLAM and the pipeline around it.
 
 Every hyper-parameter lives in a frozen dataclass with a docstring per field. The defaults are the
-paper's (SP-SLAM, Hong et al.; see DESIGN.md section 4). Recipes (YAML) override them; an unknown key
-is an error, so a typo never silently falls back to a default.
+paper's (SP-SLAM, Hong et al., IEEE TCSVT) unless a field's docstring says otherwise. Recipes
+(YAML) override them; an unknown key is an error, so a typo never silently falls back to a default.
 
 Every field carries its valid values: a ``Literal`` type lists the choices of a string field, and a
 numeric field is ``Annotated`` with its :class:`Range`. ``from_dict`` checks them all while it builds
@@ -131,9 +131,9 @@ class EncoderConfig:
     """Pixel offset used to estimate normals from the depth image by finite differences."""
     pixel_stride: PosInt = 2
     """Encode every pixel_stride-th pixel per image axis (normals still use the full image).
-    1 encodes every pixel (measured: about 0.7 s per 640x480 frame on 2 CPU cores, 0.2 s at 2,
-    the largest per-frame cost at 1); at 2 a 4 cm voxel face at 3 m still holds ~40 points. The
-    corner weights min(n / full_weight_points, 1) see the reduced density."""
+    1 encodes every pixel (about 2.3 times the cost of 2; the README gives the measured costs per
+    frame); at 2 a 4 cm voxel face at 3 m still holds ~40 points. The corner weights
+    min(n / full_weight_points, 1) see the reduced density."""
 
 
 @dataclass(frozen=True)

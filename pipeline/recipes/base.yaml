@@ -1,4 +1,5 @@
-# The paper's defaults (SP-SLAM, DESIGN.md section 4). Every dataset recipe inherits this file.
+# The paper's defaults (SP-SLAM, Hong et al., IEEE TCSVT), equal to the dataclass defaults of
+# spslam/config.py (tests/unit/test_recipes.py checks it). Every dataset recipe inherits this file.
 # Only keys that differ from the dataclass defaults need to be written; they are spelled out here
 # so the recipe documents the method.
 seed: 0

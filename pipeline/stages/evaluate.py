@@ -1,6 +1,7 @@
 """Stage ``eval``: trajectory, reconstruction, rendering and run metrics, plots and the report.
 
-Two modes share one protocol (:func:`evaluate`, a pure function returning plain data):
+Two modes share one protocol (:func:`evaluate`: it reads the files it is given, writes nothing
+and returns plain data):
 
 - workspace mode (:func:`run`): the estimate is the refined trajectory when ``refine`` is done,
   else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to the
