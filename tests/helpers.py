@@ -10,6 +10,8 @@ import pytest
 from pipeline.cli import main
 
 _CACHE: dict = {}
+"""Generated scenes by (frames, width, height, noise); ``root``: the session's folder for them,
+set from ``tmp_path_factory`` by the ``scene_cache`` fixture in conftest.py."""
 
 
 def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 48,
@@ -19,9 +21,8 @@ def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 4
 
     key = (frames, width, height, noise)
     if key not in _CACHE:
-        base = Path(tmp_path.parent.parent) / f"scene-cache-{frames}-{width}-{height}-{noise}"
-        if not base.exists():
-            generate(base, SynthOptions(frames=frames, width=width, height=height, noise=noise))
+        base = _CACHE["root"] / f"scene-{frames}-{width}-{height}-{noise}"
+        generate(base, SynthOptions(frames=frames, width=width, height=height, noise=noise))
         _CACHE[key] = base
     dst = tmp_path / name
     shutil.copytree(_CACHE[key], dst)
@@ -68,24 +69,48 @@ def skip_unless(cond: bool, reason: str) -> None:
         pytest.skip(reason)
 
 
-def kill_cli_when(args, ready, timeout: float = 120.0) -> bool:
-    """Start ``spslam-pipeline ARGS`` in a subprocess and SIGKILL it as soon as ``ready()`` is
-    true. Returns True when it was killed, False when it ended first."""
+_KILL_DRIVER = """
+import importlib, os, signal, sys
+
+target, calls, args = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
+module_name, _, attr = target.partition(":")
+owner = importlib.import_module(module_name)
+*path, name = attr.split(".")
+for part in path:
+    owner = getattr(owner, part)
+real = getattr(owner, name)
+count = [0]
+
+def hooked(*a, **k):
+    out = real(*a, **k)
+    count[0] += 1
+    if count[0] == calls:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
+
+setattr(owner, name, hooked)
+for key, mod in list(sys.modules.items()):  # the name bound by an earlier import
+    if key.split(".")[0] in ("pipeline", "spslam") and getattr(mod, name, None) is real:
+        setattr(mod, name, hooked)
+from pipeline.cli import main
+main(args)
+"""
+
+
+def kill_cli_after(args, target: str, calls: int = 1, timeout: float = 300.0) -> None:
+    """Run ``spslam-pipeline ARGS`` in a subprocess that SIGKILLs itself as soon as the
+    ``calls``-th call of ``target`` (``"module:function"`` or ``"module:Class.method"``) has
+    returned: a kill -9 at a known point of the work, whatever the load of the machine.
+    AssertionError when the process ended otherwise (finished, or failed)."""
     import os
     import signal
     import subprocess
     import sys
-    import time
 
     env = dict(os.environ, SPSLAM_NO_PROGRESS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *map(str, args)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline, killed = time.time() + timeout, False
-    while time.time() < deadline and proc.poll() is None:
-        if ready():
-            proc.send_signal(signal.SIGKILL)
-            killed = True
-            break
-        time.sleep(0.005)
-    proc.wait()
-    return killed
+    proc = subprocess.run([sys.executable, "-c", _KILL_DRIVER, target, str(calls),
+                           *map(str, args)], env=env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True, timeout=timeout)
+    assert proc.returncode == -signal.SIGKILL, (
+        f"{args}: exit code {proc.returncode} before call {calls} of {target}: "
+        f"{proc.stderr[-2000:]}")

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.mcap_io import ScanReader
 from pipeline.workspace import Workspace
-from tests.helpers import assert_one_line_error, kill_cli_when, run_cli, tiny_scene
+from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_scene
 
 
 def _manifest_status(ws: Path, stage="ingest"):
@@ -188,7 +188,7 @@ def test_locked_workspace_is_refused(tmp_path, capsys):
 
 
 def _long_scene(tmp_path: Path, n: int) -> Path:
-    """A TUM scene of n frames that reuses the same image files (cheap to build, slow to ingest)."""
+    """A TUM scene of n frames that reuses the same image files (cheap to build)."""
     scene = tiny_scene(tmp_path, frames=2, width=320, height=240)
     for name in ("rgb.txt", "depth.txt"):
         rows = _tum_list(scene, name)
@@ -199,16 +199,12 @@ def _long_scene(tmp_path: Path, n: int) -> Path:
 
 
 def test_killed_ingest_reruns_to_a_complete_mcap(tmp_path, capsys):
-    scene = _long_scene(tmp_path, 400)
+    scene = _long_scene(tmp_path, 40)
     ws = tmp_path / "ws"
-
-    def partly_written():
-        parts = list(ws.glob(".tmp-ingest-*/scan.mcap"))
-        return bool(parts) and parts[0].stat().st_size > 2_000_000
-
-    killed = kill_cli_when(["ingest", scene, ws, "--set", "ingest.compression=none"],
-                           partly_written, timeout=60)
-    assert killed, "ingest finished before it could be killed; make the scene longer"
+    # killed after 20 of the 40 frames are written to the temp MCAP
+    kill_cli_after(["ingest", scene, ws, "--set", "ingest.compression=none"],
+                   "pipeline.mcap_io:ScanWriter.write_frame", calls=20)
+    assert list(ws.glob(".tmp-ingest-*/scan.mcap"))
     assert _manifest_status(ws) == "running"
     assert not (ws / "ingest" / "scan.mcap").exists()
     rows = {r["stage"]: r["status"] for r in Workspace(ws).status_rows()}
@@ -217,4 +213,4 @@ def test_killed_ingest_reruns_to_a_complete_mcap(tmp_path, capsys):
     assert code == 0, err
     assert _manifest_status(ws) == "done"
     assert not list(ws.glob(".tmp-*"))
-    assert sum(1 for _ in ScanReader(ws / "ingest" / "scan.mcap")) == 400
+    assert sum(1 for _ in ScanReader(ws / "ingest" / "scan.mcap")) == 40

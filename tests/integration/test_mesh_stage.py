@@ -119,7 +119,7 @@ def test_mesh_f1_on_generated_scene(tmp_path):
 
 
 def test_killed_mesh_leaves_no_done_record_and_reruns_identically(tmp_path, capsys):
-    from tests.helpers import kill_cli_when, run_cli
+    from tests.helpers import kill_cli_after, run_cli
 
     _, ws_a, cfg, _ = _slammed(tmp_path)
     ws = Workspace(tmp_path / "ws_b")
@@ -128,12 +128,10 @@ def test_killed_mesh_leaves_no_done_record_and_reruns_identically(tmp_path, caps
     assert code == 0, err
     done = {n: (ws_a.root / "mesh" / n).read_bytes() for n in ("mesh_raw.ply", "mesh.ply")}
 
-    def half_written():  # the raw mesh is in the temp folder, the culled one is not yet
-        return any((t / "mesh_raw.ply").exists() and not (t / "mesh.ply").exists()
-                   for t in ws.root.glob(".tmp-mesh-*"))
-
-    assert kill_cli_when(["mesh", ws.root], half_written, timeout=120), \
-        "mesh finished before it could be killed"
+    # killed once the raw mesh is in the temp folder, before the culled one is written
+    kill_cli_after(["mesh", ws.root], "pipeline.stages.mesh:_write_ply", calls=1)
+    (tmp,) = ws.root.glob(".tmp-mesh-*")
+    assert (tmp / "mesh_raw.ply").is_file() and not (tmp / "mesh.ply").exists()
     rec = json.loads((ws.root / "manifest.json").read_text())["stages"]["mesh"]
     assert rec["status"] == "running" and not (ws.root / "mesh").exists()
     code, _, err = run_cli(capsys, "mesh", ws.root)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from pipeline.trajectory import read_tum
-from tests.helpers import assert_one_line_error, kill_cli_when, run_cli, tiny_scene
+from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_scene
 
 # small, but enough mapping for the decoders to learn a zero crossing (the mesh stage needs one)
 SLAM = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",
@@ -93,16 +93,13 @@ def test_killed_refine_resumes_to_identical_result(slammed_ws, tmp_path, capsys)
     assert code == 0, err
     ws_b = _copy(slammed_ws, tmp_path, "ws_b")
 
-    def second_checkpoint_written():
-        return any((ws_b / "checkpoints" / "refine").rglob("ckpt-00000006.pt.sha256"))
-
-    killed = kill_cli_when(["refine", ws_b, *args], second_checkpoint_written, timeout=300)
-    assert killed, "refine finished before it could be killed"
+    # killed right after the checkpoint of iteration 6 (the second one) is complete
+    kill_cli_after(["refine", ws_b, *args], "pipeline.checkpoints:save_checkpoint", calls=2)
     rec = json.loads((ws_b / "manifest.json").read_text())["stages"]["refine"]
     assert rec["status"] == "running" and not (ws_b / "refine").exists()
     code, out, err = run_cli(capsys, "refine", ws_b, *args)
     assert code == 0, err
-    assert "resuming from checkpoint at iteration" in out
+    assert "resuming from checkpoint at iteration 6" in out
     for name in ("trajectory.txt", "losses.json", "losses.png"):
         assert (ws_a / "refine" / name).read_bytes() == (ws_b / "refine" / name).read_bytes()
     ma = torch.load(ws_a / "refine" / "model.pt", weights_only=True)

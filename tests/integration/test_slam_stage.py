@@ -9,7 +9,7 @@ import torch
 from pipeline.checkpoints import list_checkpoints
 from pipeline.mcap_io import ScanReader
 from pipeline.trajectory import read_tum
-from tests.helpers import (assert_one_line_error, copy_sources, kill_cli_when, run_cli,
+from tests.helpers import (assert_one_line_error, copy_sources, kill_cli_after, run_cli,
                            tiny_scene)
 
 FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
@@ -76,21 +76,7 @@ def test_slam_without_ingest_is_one_line(tmp_path, capsys):
     assert_one_line_error(code, err, "ingest")
 
 
-def test_killed_slam_resumes_to_identical_result(tmp_path, capsys):
-    _, ws_a = _ingested(tmp_path, capsys, "ws_a")
-    code, _, err = run_cli(capsys, "slam", ws_a, *FAST)
-    assert code == 0, err
-    _, ws_b = _ingested(tmp_path, capsys, "ws_b")
-
-    def fourth_checkpoint_written():
-        return any((ws_b / "checkpoints" / "slam").rglob("ckpt-00000004.pt.sha256"))
-
-    killed = kill_cli_when(["slam", ws_b, *FAST], fourth_checkpoint_written, timeout=300)
-    assert killed, "slam finished before it could be killed"
-    assert json.loads((ws_b / "manifest.json").read_text())["stages"]["slam"]["status"] == "running"
-    code, out, err = run_cli(capsys, "slam", ws_b, *FAST)
-    assert code == 0, err
-    assert "resuming from checkpoint at frame" in out
+def _assert_same_result(ws_a: Path, ws_b: Path) -> None:
     assert (ws_a / "slam" / "trajectory.txt").read_text() == (ws_b / "slam" / "trajectory.txt").read_text()
     ma, mb = _model(ws_a), _model(ws_b)
     assert ma.keys() == mb.keys()
@@ -98,28 +84,39 @@ def test_killed_slam_resumes_to_identical_result(tmp_path, capsys):
         assert torch.equal(ma[k], mb[k]), k
 
 
-def test_corrupt_newest_checkpoint_falls_back(tmp_path, capsys):
-    """A damaged newest checkpoint is skipped with a warning; the run still completes."""
-    from pipeline.checkpoints import save_checkpoint
-    from pipeline.recipes import load_saved
-    from pipeline.stages.slam import stage_config
-    from pipeline.workspace import Workspace
+def _killed_after_two_checkpoints(tmp_path, capsys, frames: int) -> tuple[Path, Path]:
+    """(ws_a, ws_b): ws_a's slam pass done uninterrupted, ws_b's killed right after its second
+    checkpoint (frame 4) is complete."""
+    _, ws_a = _ingested(tmp_path, capsys, "ws_a", frames=frames)
+    code, _, err = run_cli(capsys, "slam", ws_a, *FAST)
+    assert code == 0, err
+    _, ws_b = _ingested(tmp_path, capsys, "ws_b", frames=frames)
+    kill_cli_after(["slam", ws_b, *FAST], "pipeline.checkpoints:save_checkpoint", calls=2)
+    assert json.loads((ws_b / "manifest.json").read_text())["stages"]["slam"]["status"] == "running"
+    return ws_a, ws_b
 
-    _, ws = _ingested(tmp_path, capsys)
-    code, _, err = run_cli(capsys, "slam", ws, *FAST, "--set", "slam.checkpoint_every=100")
+
+def test_killed_slam_resumes_to_identical_result(tmp_path, capsys):
+    ws_a, ws_b = _killed_after_two_checkpoints(tmp_path, capsys, frames=8)
+    code, out, err = run_cli(capsys, "slam", ws_b, *FAST)
     assert code == 0, err
-    ref = (ws / "slam" / "trajectory.txt").read_text()
-    w = Workspace(ws)
-    key = w.record("slam")["key"]
-    ck = w.checkpoint_dir("slam", key)
-    ck.mkdir(parents=True)
-    (ck / "ckpt-00000006.pt").write_bytes(b"garbage")
-    (ck / "ckpt-00000006.pt.sha256").write_text("0" * 64 + "\n")
-    code, out, err = run_cli(capsys, "slam", ws, *FAST, "--set", "slam.checkpoint_every=100", "--force")
+    assert "resuming from checkpoint at frame 4" in out
+    _assert_same_result(ws_a, ws_b)
+
+
+def test_corrupt_newest_checkpoint_falls_back(tmp_path, capsys):
+    """A damaged newest checkpoint is skipped with a warning; the run resumes from the older one
+    and ends with the numbers of an uninterrupted run."""
+    ws_a, ws_b = _killed_after_two_checkpoints(tmp_path, capsys, frames=6)
+    (ck,) = (ws_b / "checkpoints" / "slam").iterdir()
+    assert [p.name for p in list_checkpoints(ck)] == ["ckpt-00000002.pt", "ckpt-00000004.pt"]
+    (ck / "ckpt-00000004.pt").write_bytes(b"garbage")  # its recorded hash no longer matches
+    code, out, err = run_cli(capsys, "slam", ws_b, *FAST)
     assert code == 0, err
-    assert "ckpt-00000006.pt" in out and "skipped" in out
-    assert (ws / "slam" / "trajectory.txt").read_text() == ref
-    assert list_checkpoints(ck) == [] or not ck.exists()
+    assert "ckpt-00000004.pt: checkpoint is corrupt" in out and "skipped" in out
+    assert "resuming from checkpoint at frame 2" in out
+    _assert_same_result(ws_a, ws_b)
+    assert not ck.exists()
 
 
 def test_slam_tracks_a_tiny_generated_sequence(tmp_path, capsys):

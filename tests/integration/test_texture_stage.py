@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tests.helpers import assert_one_line_error, kill_cli_when, run_cli, tiny_scene
+from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_scene
 
 # mapping-only (ground-truth poses) and enough first-frame mapping for a surface that faces the
 # cameras where they saw it, so that the photometric mode has something to see
@@ -111,11 +111,10 @@ def test_killed_texture_leaves_no_done_record_and_reruns_identically(meshed_ws, 
     assert code == 0, err
     ws_b = _copy(meshed_ws, tmp_path, "ws_b")
 
-    def half_written():  # the texture is in the temp folder, the meshes are not yet
-        return any((t / "texture.png").exists() for t in ws_b.glob(".tmp-texture-*"))
-
-    killed = kill_cli_when(["texture", ws_b, *SIZE], half_written, timeout=120)
-    assert killed, "texture finished before it could be killed"
+    # killed once the GLB and OBJ are in the temp folder, before the MTL and the stats
+    kill_cli_after(["texture", ws_b, *SIZE], "pipeline.stages.texture:_write_obj", calls=1)
+    (tmp,) = ws_b.glob(".tmp-texture-*")
+    assert (tmp / "mesh_textured.obj").is_file() and not (tmp / "mesh_textured.mtl").exists()
     rec = json.loads((ws_b / "manifest.json").read_text())["stages"]["texture"]
     assert rec["status"] == "running" and not (ws_b / "texture").exists()
     code, out, err = run_cli(capsys, "status", ws_b)

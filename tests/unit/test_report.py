@@ -16,17 +16,37 @@ def _circle(n=50):
     return gt, gt + 0.01
 
 
-def test_plots_are_pngs(tmp_path):
+def _pixels_near(image: np.ndarray, colour: str, tol: int = 12) -> int:
+    """How many pixels of an (H, W, 3) uint8 image lie within ``tol`` of ``colour`` (#rrggbb)."""
+    rgb = np.array([int(colour[i:i + 2], 16) for i in (1, 3, 5)])
+    return int((np.abs(image[..., :3].astype(int) - rgb).max(axis=-1) <= tol).sum())
+
+
+def test_plots_draw_their_data(tmp_path):
+    """Each plot is a PNG of its figure's size that shows every series in its colour."""
+    from PIL import Image
+
     gt, est = _circle()
     rows = [{"frame": i, "track_loss": 0.1 / (i + 1), "track_ms": 5.0 + i,
              "map_ms": 20.0 * (i % 5 == 0)} for i in range(10)]
     rows[0]["track_loss"] = float("nan")  # the first frame is not tracked
-    paths = [plot_trajectory(tmp_path / "t.png", est, gt),
-             plot_ate(tmp_path / "a.png", np.arange(50) * 0.1, np.full(50, 0.01), 0.01),
-             plot_tracking(tmp_path / "k.png", rows),
-             plot_mesh_errors(tmp_path / "m.png", gt, np.linspace(0, 0.1, 50), 0.05)]
-    for p in paths:
-        assert p.read_bytes()[:8] == PNG and p.stat().st_size > 5000
+    cases = [  # path, (width, height) in pixels at 110 dpi, colours of the series drawn
+        (plot_trajectory(tmp_path / "t.png", est, gt), (1100, 506),
+         ("#4d4d4d", "#d62728", "#2ca02c")),          # ground truth, estimate, start
+        (plot_ate(tmp_path / "a.png", np.arange(50) * 0.1, np.linspace(0, 0.02, 50), 0.01),
+         (1100, 374), ("#1f77b4", "#d62728")),         # per-frame ATE, RMSE line
+        (plot_tracking(tmp_path / "k.png", rows), (1100, 572),
+         ("#9467bd", "#1f77b4", "#ff7f0e")),           # loss, tracking and mapping times
+        (plot_mesh_errors(tmp_path / "m.png", gt, np.linspace(0, 0.1, 50), 0.05), (770, 660),
+         ("#440154", "#fde725")),                      # viridis at 0 and at 2x the threshold
+    ]
+    for path, size, colours in cases:
+        assert path.read_bytes()[:8] == PNG
+        with Image.open(path) as im:
+            assert im.size == size, path.name
+            image = np.asarray(im.convert("RGB"))
+        for colour in colours:
+            assert _pixels_near(image, colour) > 20, (path.name, colour)
 
 
 def test_report_is_self_contained(tmp_path):

@@ -75,13 +75,32 @@ def test_keyframe_strategy(frames):
     assert [s.frame for s in slam.stats if s.map_iters > 0] == [0, 5]
 
 
+def _fused_after_first_map(seq, K, fusion: bool):
+    """(slam, corner keys, embeddings) after frame 0 (mapped), then frames 1-4 integrated with
+    ground-truth poses and no mapping step among them."""
+    slam = _run(seq, K, ["tracking.enabled=false", f"volume.fusion={str(fusion).lower()}"], n=1)
+    vol = slam.field.volume
+    keys, emb = vol.keys.clone(), vol.embeddings.detach().clone()
+    for rgb, depth, gt in seq[1:5]:
+        slam.step(rgb, depth, gt)
+    assert all(s.map_iters == 0 for s in slam.stats[1:5])
+    return slam, keys, emb
+
+
 def test_fusion_off_only_inserts(frames):
+    """Fusion off: a frame allocates and encodes its new corners only; every corner already there
+    keeps the embedding mapping left it. Fusion on moves them (the prior's average)."""
     seq, K = frames
+    off, keys, emb = _fused_after_first_map(seq, K, fusion=False)
+    vol, n = off.field.volume, len(keys)
+    assert vol.num_corners > n                      # frames 1-4 did insert corners
+    assert torch.equal(vol.keys[:n], keys)          # the old ones kept their rows
+    assert torch.equal(vol.embeddings.detach()[:n], emb)
+    on, keys_on, emb_on = _fused_after_first_map(seq, K, fusion=True)
     # ground-truth poses: the same corners are allocated, only their fusion differs
-    on = _run(seq, K, ["tracking.enabled=false", "volume.fusion=true"], n=3)
-    off = _run(seq, K, ["tracking.enabled=false", "volume.fusion=false"], n=3)
-    assert on.field.volume.num_corners == off.field.volume.num_corners
-    assert not torch.equal(on.field.volume.weights, off.field.volume.weights)
+    assert on.field.volume.num_corners == vol.num_corners and torch.equal(keys_on, keys)
+    assert not torch.equal(on.field.volume.embeddings.detach()[:n], emb_on)
+    assert not torch.equal(on.field.volume.weights, vol.weights)
 
 
 def test_state_dict_round_trip_continues_identically(frames):
