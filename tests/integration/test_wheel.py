@@ -18,11 +18,7 @@ import sysconfig
 import zipfile
 from pathlib import Path
 
-import pytest
-
 from tests.conftest import REPO
-
-pytestmark = pytest.mark.slow
 
 TINY = ["mapping.iters_first=10", "mapping.iters=2", "tracking.iters=2", "tracking.pixels=64",
         "mapping.pixels=128", "pixeldb.per_frame=300", "slam.checkpoint_every=100",

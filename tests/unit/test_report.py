@@ -16,8 +16,9 @@ def _circle(n=50):
     return gt, gt + 0.01
 
 
-def _pixels_near(image: np.ndarray, colour: str, tol: int = 12) -> int:
-    """How many pixels of an (H, W, 3) uint8 image lie within ``tol`` of ``colour`` (#rrggbb)."""
+def _pixels_near(image: np.ndarray, colour: str, tol: int = 60) -> int:
+    """How many pixels of an (H, W, 3) uint8 image lie within ``tol`` of ``colour`` (#rrggbb) in
+    every channel (thin lines are anti-aliased: a 1-pixel line blends into two rows)."""
     rgb = np.array([int(colour[i:i + 2], 16) for i in (1, 3, 5)])
     return int((np.abs(image[..., :3].astype(int) - rgb).max(axis=-1) <= tol).sum())
 
