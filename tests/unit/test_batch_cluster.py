@@ -83,3 +83,44 @@ def test_cuda_scans_ask_for_the_gpu_resource(tmp_path):
     cpu = _RecordingClient()
     submit_scan(cpu, ScanSpec("s", str(tmp_path)), tmp_path, retries=0)
     assert [k["resources"] for _, k in cpu.calls] == [None]
+
+
+def _worker_line(yaml_text: str, tmp_path) -> str:
+    path = tmp_path / "scans.yaml"
+    path.write_text(yaml_text)
+    cluster = slurm_cluster(load_batch(path).slurm)
+    try:
+        lines = cluster.job_script().splitlines()
+    finally:
+        cluster.close()
+    return next(ln for ln in lines if "dask_worker" in ln or "dask worker" in ln)
+
+
+def test_slurm_defaults_one_thread_per_process_and_a_lifetime(tmp_path):
+    """cores: 8 without processes: 8 single-threaded workers (torch threads are per process),
+    each retiring (staggered) before the 03:30:00 walltime kills the job."""
+    worker = _worker_line(SLURM_YAML.replace("    processes: 2\n", ""), tmp_path)
+    assert "--nworkers 8" in worker and "--nthreads 1" in worker, worker
+    words = worker.split()
+    life = int(words[words.index("--lifetime") + 1].rstrip("s"))
+    stagger = int(words[words.index("--lifetime-stagger") + 1].rstrip("s"))
+    assert 0 < stagger and life + stagger < 3.5 * 3600 and life > 3 * 3600
+    # a lifetime the batch file sets is kept as it is
+    own = SLURM_YAML.replace("    processes: 2\n", '    worker_extra_args: ["--lifetime", "55m"]\n')
+    words = _worker_line(own, tmp_path).split()
+    assert words.count("--lifetime") == 1 and words[words.index("--lifetime") + 1] == "55m"
+
+
+def test_walltime_parsing():
+    import pytest
+
+    from pipeline.cluster import lifetime_args, walltime_seconds
+    from pipeline.errors import BatchError
+
+    assert walltime_seconds("02:00:00") == 7200 and walltime_seconds("30") == 1800
+    assert walltime_seconds("10:30") == 630 and walltime_seconds("1-12") == 36 * 3600
+    assert walltime_seconds("1-00:30") == 24 * 3600 + 1800
+    assert lifetime_args("00:30:00") == ["--lifetime", "1620s", "--lifetime-stagger", "90s"]
+    assert lifetime_args("00:03:00") == []
+    with pytest.raises(BatchError, match="walltime"):
+        walltime_seconds("two hours")
