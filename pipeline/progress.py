@@ -18,7 +18,8 @@ def progress_bar(total: int | None, desc: str, unit: str = "it") -> tqdm:
 
 
 def stage_logger(path, echo=True):
-    """A ``log(msg)`` callable that prints ``msg`` and appends it, timestamped, to ``path``."""
+    """A ``log(msg)`` callable that prints ``msg`` and appends it, timestamped, to ``path``. The
+    line is printed above any live progress bar (which is redrawn after it), not through it."""
     import time
     from pathlib import Path
 
@@ -26,7 +27,8 @@ def stage_logger(path, echo=True):
 
     def log(msg: str) -> None:
         if echo:
-            print(msg, flush=True)
+            with tqdm.external_write_mode():
+                print(msg, flush=True)
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "a") as f:
             f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}\n")
