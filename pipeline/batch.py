@@ -1,16 +1,19 @@
 """``spslam-pipeline batch``: many scans on a Dask distributed cluster, one workspace each.
 
-Each scan runs :func:`pipeline.runner.run_chain` in ``ROOT/<name>`` on a worker, so a rerun skips
+Each scan's task runs ``spslam-pipeline run`` for its stage range in ``ROOT/<name>`` in a child
+process of the worker (:mod:`pipeline.scan_process`): native libraries run on a main thread, torch
+settings and memory are per scan, and a child that crashes fails its scan only. A rerun skips
 current stages and resumes interrupted ones through that workspace's manifest. A scan's chain is
 split into tasks by the resources its stages need: with ``device: cuda`` the stages that run the
 scene model on the device (slam, refine, mesh, texture, eval) form one task submitted with
 ``resources={"GPU": 1}``; ingest stays a CPU task. Only plain data (the :class:`ScanSpec`, paths
-as strings) travels to the workers, which rebuild the config themselves.
+as strings) travels to the workers.
 
-A scan's failure is recorded with its one-line error and the others go on; a failed task is tried
-again ``options.retries`` times (Dask ``retries=``). At the end ``ROOT/batch_summary.md`` and
-``ROOT/batch_summary.json`` list every scan's status, ATE and F1 (from ``eval/metrics.json``),
-time and error.
+A scan's failure is recorded with its one-line error, the child's exit status and the tail of
+its log, and the others go on; a failed task is tried again ``options.retries`` times (Dask
+``retries=``). At the end ``ROOT/batch_summary.md`` and ``ROOT/batch_summary.json`` list every
+scan's status, ATE and F1 (from ``eval/metrics.json``), compute time (from its manifest), exit
+status and error.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Callable
 from pipeline.batch_spec import BatchSpec, ScanSpec
 from pipeline.cluster import GPU, open_client
 from pipeline.errors import PipelineError
+from pipeline.scan_process import describe_exit
 from pipeline.workspace import Workspace, atomic_write_text
 
 # Stages that run the scene model on cfg.device; with cuda they need a GPU worker.
@@ -32,7 +36,14 @@ DEVICE_STAGES = ("slam", "refine", "mesh", "texture", "eval")
 
 
 class ScanFailed(PipelineError):
-    """A scan's chain failed on a worker; the message is its one-line error."""
+    """A scan's chain failed on a worker; the message is its one-line error, with the child
+    process's exit status (negative: the signal that killed it) and the tail of its output."""
+
+    def __init__(self, message: str, exit_status: int | None = None,
+                 log_tail: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.exit_status = exit_status
+        self.log_tail = tuple(log_tail)
 
 
 def segments(stages: tuple[str, ...], device: str) -> list[tuple[tuple[str, ...], dict | None]]:
@@ -67,28 +78,37 @@ def read_metrics(ws: Workspace) -> dict:
     return out
 
 
+def compute_seconds(ws: Workspace, stages: tuple[str, ...]) -> float | None:
+    """Wall seconds the done stages of ``stages`` took when they ran (from the manifest), so a
+    rerun that skips them still shows what they cost."""
+    try:
+        recs = ws.read_manifest()["stages"]
+    except PipelineError:
+        return None
+    walls = [recs[s].get("wall_s") or 0.0 for s in stages
+             if recs.get(s, {}).get("status") == "done"]
+    return round(sum(walls), 3) if walls else None
+
+
 def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | None = None) -> dict:
-    """Worker task: run ``stages`` of one scan's chain in ``root/<name>``. Raises ScanFailed."""
-    from pipeline.progress import stage_logger
-    from pipeline.recipes import dump_config
-    from pipeline.runner import run_chain
+    """Worker task: run ``stages`` of one scan's chain in ``root/<name>`` in a child process (see
+    :mod:`pipeline.scan_process`). Raises ScanFailed with the child's exit status and log tail.
+    ``prev`` is the result of the scan's previous task (it orders the tasks)."""
+    from pipeline.scan_process import run_child, run_command
 
     t0 = time.perf_counter()
     spec = ScanSpec(**scan)
     ws = Workspace(Path(root) / spec.name)
-    try:
-        cfg = spec.config()
-        src = Path(spec.source)
-        if stages[0] == "ingest" and not src.exists():
-            raise ScanFailed(f"{src}: no such source recording")
-        with ws.lock():
-            atomic_write_text(ws.config_path, dump_config(cfg))
-            run_chain(ws, cfg, src=src, start=stages[0], stop=stages[-1],
-                      echo=stage_logger(ws.log_path("batch"), echo=False))
-    except Exception as e:
-        raise ScanFailed(_one_line(e)) from None
-    wall = (prev or {}).get("wall_s", 0.0) + time.perf_counter() - t0
-    return {"wall_s": round(wall, 3), **read_metrics(ws)}
+    if stages[0] == "ingest" and not Path(spec.source).exists():
+        raise ScanFailed(f"{spec.source}: no such source recording")
+    cmd = run_command(spec.source, ws.root, stages[0], stages[-1], spec.recipe, spec.overrides,
+                      spec.gt_traj, spec.gt_mesh)
+    res = run_child(cmd, ws.log_path("batch"))
+    if res.exit_status != 0:
+        raise ScanFailed(res.error, exit_status=res.exit_status, log_tail=res.log_tail)
+    batch_s = (prev or {}).get("batch_s", 0.0) + time.perf_counter() - t0
+    return {"wall_s": compute_seconds(ws, spec.stages()), "batch_s": round(batch_s, 3),
+            "exit_status": 0, **read_metrics(ws)}
 
 
 def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
@@ -105,22 +125,30 @@ def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
 
 def _row(scan: ScanSpec, root: Path, future) -> dict:
     row = {"name": scan.name, "workspace": str(root / scan.name), "status": "done",
-           "ate_rmse_m": None, "f1_pct": None, "wall_s": None, "error": ""}
+           "ate_rmse_m": None, "f1_pct": None, "wall_s": None, "batch_s": None,
+           "exit_status": None, "error": "", "log_tail": []}
     if future.status == "finished":
         row.update(future.result())
         return row
     try:
-        error = _one_line(future.exception()) if future.status == "error" else future.status
+        exc = future.exception() if future.status == "error" else None
+        error = _one_line(exc) if exc is not None else future.status
     except Exception as e:  # a cancelled or lost task: its state is the error
-        error = _one_line(e)
-    row.update(status="failed", error=error)
+        exc, error = None, _one_line(e)
+    row.update(status="failed", error=error, exit_status=getattr(exc, "exit_status", None),
+               log_tail=list(getattr(exc, "log_tail", ())))
     return row
+
+
+def _executing(dask_worker) -> list:
+    """Worker side: the keys of the tasks this worker is executing now (not those queued)."""
+    return [ts.key for ts in dask_worker.state.executing]
 
 
 def _running(client, tasks: list[list]) -> int:
     keys = {f.key for futures in tasks for f in futures}
     try:
-        busy = client.processing()
+        busy = client.run(_executing)
     except Exception:  # progress only: never fail the batch over it
         return 0
     return sum(1 for ks in busy.values() for k in ks if k in keys)
@@ -175,13 +203,19 @@ def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
 
 def summary_markdown(rows: list[dict], wall_s: float) -> str:
     lines = [f"# Batch summary\n\n{sum(r['status'] == 'done' for r in rows)} of {len(rows)} "
-             f"scans done in {wall_s:.1f} s.\n",
+             f"scans done in {wall_s:.1f} s. Time is the compute time of the scan's stages "
+             "(from its manifest, also when a rerun skipped them).\n",
              "| scan | status | ATE RMSE (cm) | F1 (%) | time (s) | error |",
              "|---|---|---:|---:|---:|---|"]
     for r in rows:
         err = r["error"].replace("|", "\\|")
         lines.append(f"| {r['name']} | {r['status']} | {_fmt(r['ate_rmse_m'], 100)} | "
                      f"{_fmt(r['f1_pct'])} | {_fmt(r['wall_s'], digits=1)} | {err} |")
+    for r in rows:
+        if r["status"] != "done" and r.get("log_tail"):
+            how = "" if r.get("exit_status") is None else f", {describe_exit(r['exit_status'])}"
+            lines += ["", f"## {r['name']}: the end of its log{how}", "", "```",
+                      *r["log_tail"], "```"]
     return "\n".join(lines) + "\n"
 
 

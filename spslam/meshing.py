@@ -23,6 +23,7 @@ Conventions:
 from __future__ import annotations
 
 import itertools
+import threading
 from typing import Callable, Sequence
 
 import numpy as np
@@ -255,7 +256,13 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
     Returns:
         vertices (V', 3) float64, faces (F', 3) int64, colours (V', 3) uint8, and the counts
         removed by each step (``<step>_vertices`` / ``<step>_faces``, ints).
+    Raises:
+        RuntimeError off the main thread: pymeshlab corrupts the heap there (the process aborts
+        later, far from the cause); run it in a process of its own, as the batch does.
     """
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("clean_mesh must run on the main thread (pymeshlab corrupts the heap "
+                           f"off it); called from thread {threading.current_thread().name!r}")
     import pymeshlab
 
     v = np.asarray(vertices, np.float64)

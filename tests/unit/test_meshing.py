@@ -180,6 +180,27 @@ def test_clean_removes_small_floating_component():
     assert len(fd) <= 210 and rd["decimation_faces"] > 500
 
 
+def test_clean_refuses_to_run_off_the_main_thread():
+    """pymeshlab corrupts the heap off the main thread (how a Dask worker runs a task): an error
+    at the call instead of an abort later. The batch runs stages in a child's main thread."""
+    import threading
+
+    v, f = _wall(1.0, 0.5, 4)
+    col = np.zeros_like(v, dtype=np.uint8)
+    errors = []
+
+    def call():
+        try:
+            clean_mesh(v, f, col)
+        except RuntimeError as e:
+            errors.append(str(e))
+
+    t = threading.Thread(target=call, name="dask-worker-like")
+    t.start()
+    t.join()
+    assert len(errors) == 1 and "main thread" in errors[0] and "dask-worker-like" in errors[0]
+
+
 def test_submesh_drops_unused_vertices():
     v, f = _wall(1.0, 0.3, 2)
     c = np.arange(len(v) * 3).reshape(-1, 3)
