@@ -25,11 +25,13 @@ Layout::
         overrides: ["tracking.iters=4"]
         from: slam            # optional stage range
         to: mesh
+        gt_mesh: data/office.ply      # optional ground truth for eval, relative to the batch
+        gt_traj: data/office_gt.txt   # file's folder (default: what the source carries)
 
 An unknown key, a missing ``name`` or ``source``, a duplicate name, an unknown stage or a recipe
 or override that does not resolve is an error naming the batch file. A source path that does not
 exist is not: on a cluster the workers may see other file systems than the submitting machine, so
-it fails that scan alone, when it runs.
+it fails that scan alone, when it runs (so does a ``gt_mesh`` / ``gt_traj`` that does not exist).
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ from pipeline.runner import stage_range
 
 TOP_KEYS = ("options", "scans")
 OPTION_KEYS = ("retries", "workers", "progress_every", "slurm")
-SCAN_KEYS = ("name", "source", "format", "recipe", "overrides", "from", "to")
+SCAN_KEYS = ("name", "source", "format", "recipe", "overrides", "from", "to", "gt_mesh",
+             "gt_traj")
 SLURM_KEYS = ("queue", "account", "cores", "memory", "walltime", "gpus", "jobs", "processes",
               "job_extra_directives", "job_script_prologue", "worker_extra_args",
               "log_directory", "local_directory", "python", "interface")
@@ -63,6 +66,8 @@ class ScanSpec:
     overrides: tuple[str, ...] = ()
     start: str | None = None
     stop: str | None = None
+    gt_traj: str | None = None
+    gt_mesh: str | None = None
 
     def config(self):
         """The scan's resolved config (recipe + overrides)."""
@@ -118,6 +123,12 @@ def _recipe(path: Path, value) -> str:
     return str(rel.resolve()) if value.endswith((".yaml", ".yml")) and rel.exists() else value
 
 
+def _path(path: Path, value) -> str:
+    """A path from the batch file, relative to its folder."""
+    p = Path(str(value)).expanduser()
+    return str(p if p.is_absolute() else (path.parent / p).resolve())
+
+
 def _scan(path: Path, i: int, data) -> ScanSpec:
     where = f"scans[{i}]"
     _check_keys(path, where, data, SCAN_KEYS)
@@ -129,10 +140,9 @@ def _scan(path: Path, i: int, data) -> ScanSpec:
         raise _fail(path, f"{where}: name '{name}' must be a plain folder name "
                           "(letters, digits, '.', '_', '-')")
     where = f"{where} ({name})"
-    source = Path(str(data["source"])).expanduser()
-    source = source if source.is_absolute() else (path.parent / source).resolve()
-    spec = ScanSpec(name, str(source), _recipe(path, data.get("recipe")),
-                    _overrides(path, where, data), data.get("from"), data.get("to"))
+    gt = {k: _path(path, data[k]) for k in ("gt_traj", "gt_mesh") if data.get(k)}
+    spec = ScanSpec(name, _path(path, data["source"]), _recipe(path, data.get("recipe")),
+                    _overrides(path, where, data), data.get("from"), data.get("to"), **gt)
     try:
         spec.stages()
         spec.config()

@@ -75,3 +75,6 @@ class SourceSequence:
     """Raw depth values that mean 'no measurement' (7-Scenes also uses 65535)."""
     extra: dict = field(default_factory=dict)
     """Reader-specific notes recorded in the MCAP metadata (for example the pose convention)."""
+    gt_mesh: Path | None = None
+    """A ground-truth mesh (metres, the ground-truth poses' world) the recording comes with; eval
+    uses it when no other is given."""

@@ -2,6 +2,8 @@
 
 Layout: ``rgb.txt`` and ``depth.txt`` (lines ``timestamp relative/path``, ``#`` comments), optional
 ``groundtruth.txt`` (``t tx ty tz qx qy qz qw``). Depth is uint16 PNG at 5000 units per metre.
+The project's synthetic scenes (``synth.json`` beside them) carry their ground-truth mesh as
+``mesh.ply``.
 
 - Each depth is associated one-to-one with the nearest rgb timestamp within ``max_time_diff``
   (greedy by smallest difference, as TUM's ``associate.py``). A frame's ``timestamp`` is its rgb
@@ -120,4 +122,7 @@ def open(path: Path, max_time_diff: float = 0.02) -> SourceSequence:  # noqa: A0
                                   pose=None if g is None else gt_poses[g].copy()))
     extra = {"pose_convention": "TUM ground truth, camera-to-world OpenCV frame, used as stored",
              "timestamps": "rgb timestamps; depth associated within %g s" % max_time_diff}
-    return common.build_sequence("tum", root, intr, scale, frames, files, extra=extra)
+    mesh = root / "mesh.ply"  # the ground-truth mesh of `spslam-pipeline synth`'s layout
+    gt_mesh = mesh if (root / "synth.json").is_file() and mesh.is_file() else None
+    return common.build_sequence("tum", root, intr, scale, frames, files, extra=extra,
+                                 gt_mesh=gt_mesh)

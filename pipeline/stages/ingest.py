@@ -69,6 +69,7 @@ def _write(seq: SourceSequence, cfg: IngestConfig, out: Path) -> tuple[int, dict
             "depth_scale": seq.depth_scale, "depth_invalid": list(seq.depth_invalid),
             "source_root": str(seq.root), "source_files": hashes, "extra": seq.extra,
             "selection": dataclasses.asdict(cfg),
+            "gt_mesh": str(seq.gt_mesh.resolve()) if seq.gt_mesh else None,
         }
         writer.add_metadata(meta)
     return n, hashes
