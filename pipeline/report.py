@@ -262,6 +262,8 @@ def _sections(metrics: dict) -> list[tuple[str, list[tuple[str, str]]]]:
 
 def _markdown(metrics: dict, plots: Sequence[Path], title: str) -> str:
     lines = [f"# {title}", ""]
+    if metrics.get("warnings"):
+        lines += ["## warnings", ""] + [f"- **warning:** {w}" for w in metrics["warnings"]] + [""]
     for name, rows in _sections(metrics):
         lines += [f"## {name}", "", "| metric | value |", "|---|---|"]
         lines += [f"| {k} | {v} |" for k, v in rows] + [""]
@@ -274,6 +276,7 @@ _CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto
 h1{font-size:1.6em}h2{font-size:1.2em;margin-top:1.6em;border-bottom:1px solid #ddd}
 table{border-collapse:collapse;font-size:.9em}td,th{border:1px solid #ddd;padding:3px 8px;
 text-align:left}td.v{font-family:monospace;text-align:right}tr:nth-child(even){background:#f6f6f6}
+.warn{color:#a40000;background:#fff3f3;border:1px solid #e0a0a0;padding:.5em 2em}
 figure{margin:1em 0}img{max-width:100%;border:1px solid #eee}figcaption{color:#666}"""
 
 
@@ -281,6 +284,9 @@ def _html(metrics: dict, plots: Sequence[Path], title: str) -> str:
     e = html.escape
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{e(title)}</title>"
              f"<style>{_CSS}</style></head><body><h1>{e(title)}</h1>"]
+    if metrics.get("warnings"):
+        items = "".join(f"<li><b>warning:</b> {e(w)}</li>" for w in metrics["warnings"])
+        parts.append(f"<h2>warnings</h2><ul class='warn'>{items}</ul>")
     for name, rows in _sections(metrics):
         body = "".join(f"<tr><td>{e(k)}</td><td class='v'>{e(v)}</td></tr>" for k, v in rows)
         parts.append(f"<h2>{e(name)}</h2><table><tr><th>metric</th><th>value</th></tr>"

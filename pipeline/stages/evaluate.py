@@ -3,11 +3,16 @@
 Two modes share one protocol (:func:`evaluate`, a pure function returning plain data):
 
 - workspace mode (:func:`run`): the estimate is the refined trajectory when ``refine`` is done,
-  else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to the
-  poses the scan carries. Run metrics come from the manifest and ``frames.csv``; rendering metrics
+  else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to what
+  the scan carries (its poses; the mesh its source names, e.g. ``synth``'s ``mesh.ply``). The
+  ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
+  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and ``frames.csv``; rendering metrics
   from the slam model on held-out frames. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
-  truth, written atomically into a folder of the user's choice.
+  truth, written atomically into a folder of the user's choice (no cameras: no culling).
+
+A protocol step that cannot be applied (an unculled ground-truth mesh) is a warning in
+``metrics.json`` (``warnings``), at the top of the report, and on the console.
 
 Poses are camera-to-world in the OpenCV camera frame; trajectories are TUM files.
 """
@@ -102,16 +107,26 @@ def _transformed(mesh: trimesh.Trimesh, T: np.ndarray) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices=v, faces=np.array(mesh.faces), process=False)
 
 
-def _culled(gt: trimesh.Trimesh, cameras: dict | None, o: EvalConfig, gt_mesh: Path
-            ) -> tuple[trimesh.Trimesh, dict]:
+NO_CAMERAS = "no camera poses (external mode)"
+
+
+def culling_warning(why: str) -> str:
+    """The warning for a ground-truth mesh that could not be culled, and why."""
+    return (f"the ground-truth mesh is NOT culled to what the cameras saw ({why}): accuracy, "
+            "completion and F1 count surfaces the recording never observed and are not "
+            "comparable with culled results")
+
+
+def _culled(gt: trimesh.Trimesh, cameras: dict | None, o: EvalConfig, gt_mesh: Path,
+            why: str) -> tuple[trimesh.Trimesh, dict]:
     if not o.cull_gt or cameras is None:
-        why = "disabled" if not o.cull_gt else "no cameras (external mode or no ground truth)"
-        return gt, {"gt_culling": f"none: {why}"}
+        return gt, {"gt_culling": f"none: {'disabled' if not o.cull_gt else why}"}
     culled = cull_to_cameras(gt, cameras["poses"], cameras["K"], cameras["width"],
                              cameras["height"], cameras.get("depth"), o.cull_tolerance)
     if len(culled.faces) == 0:
         raise InputError(gt_mesh, "no face of the ground-truth mesh is seen by any camera")
     return culled, {"gt_culling": {"rule": "face centroid in a camera frustum, not occluded",
+                                   "poses_from": cameras.get("poses_from", "given"),
                                    "depth_test": cameras.get("depth") is not None,
                                    "depth_tolerance_m": o.cull_tolerance,
                                    "cameras": int(len(cameras["poses"])),
@@ -131,8 +146,8 @@ def _accuracy_points(pred: trimesh.Trimesh, gt: trimesh.Trimesh, o: EvalConfig, 
     return {"xyz": np.round(pts, 4).tolist(), "dist_m": np.round(d, 4).tolist()}
 
 
-def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: int
-           ) -> tuple[dict, dict]:
+def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: int,
+           why: str = NO_CAMERAS) -> tuple[dict, dict]:
     pred, gt = read_mesh(mesh), read_mesh(gt_mesh)
     steps = {"pred_transform": "none"}
     if alignment is not None:
@@ -140,7 +155,7 @@ def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: i
         how = "first matched pose" if o.mesh_align == "first_pose" else f"ATE {o.align}"
         steps["pred_transform"] = f"estimate world -> ground truth by the {how}"
         steps["pred_transform_matrix"] = alignment.tolist()
-    gt, cull = _culled(gt, cameras, o, gt_mesh)
+    gt, cull = _culled(gt, cameras, o, gt_mesh, why)
     res = reconstruction_metrics(pred, gt, n=o.recon_points, threshold=o.threshold, seed=seed)
     out = res.to_dict()
     out["protocol"] = {**out["protocol"], **steps, **cull}
@@ -149,7 +164,8 @@ def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: i
 
 def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
              gt_mesh: Path | None = None, options: EvalConfig = EvalConfig(),
-             cameras: dict | None = None, seed: int = 0) -> dict:
+             cameras: dict | None = None, seed: int = 0, no_cameras_why: str = NO_CAMERAS
+             ) -> dict:
     """The evaluation protocol, shared by the workspace and the external mode.
 
     Args:
@@ -158,13 +174,17 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
             is moved into the ground-truth world first (``options.mesh_align``).
         options: the :class:`spslam.config.EvalConfig` protocol.
         cameras: for culling the ground truth: ``{"poses": (N, 4, 4) ground-truth camera-to-world,
-            "K": (3, 3), "width", "height", "depth": None or i -> (H, W) metres}``.
+            "K": (3, 3), "width", "height", "depth": None or i -> (H, W) metres, optional
+            "poses_from": where the poses come from}``.
         seed: the surface sampling seed.
+        no_cameras_why: why ``cameras`` is None, for the warning that the culling is skipped.
     Returns:
         plain JSON-serialisable data: ``ate``, ``rpe``, ``reconstruction`` (each with its
-        protocol, None when not computed), ``inputs`` and ``series`` (per-frame data for plots).
+        protocol, None when not computed), ``inputs``, ``series`` (per-frame data for plots) and
+        ``warnings`` (protocol steps that could not be applied, one sentence each).
     """
-    out: dict = {"schema": SCHEMA, "ate": None, "rpe": None, "reconstruction": None,
+    out: dict = {"schema": SCHEMA, "warnings": [], "ate": None, "rpe": None,
+                 "reconstruction": None,
                  "inputs": {k: None if v is None else str(v) for k, v in
                             (("traj", traj), ("gt_traj", gt_traj), ("mesh", mesh),
                              ("gt_mesh", gt_mesh))},
@@ -176,8 +196,16 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
         out.update(res)
     if mesh is not None and gt_mesh is not None:
         out["reconstruction"], out["series"]["mesh_points"] = _recon(
-            Path(mesh), Path(gt_mesh), options, alignment, cameras, seed)
+            Path(mesh), Path(gt_mesh), options, alignment, cameras, seed, no_cameras_why)
+        if options.cull_gt and cameras is None:
+            out["warnings"].append(culling_warning(no_cameras_why))
     return out
+
+
+def log_warnings(metrics: dict, log: Callable[[str], None]) -> None:
+    """Each of the protocol's warnings as a loud line of the log (and the console)."""
+    for w in metrics.get("warnings") or []:
+        log(f"eval: WARNING: {w}")
 
 
 def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
@@ -193,6 +221,7 @@ def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
         raise InputError(out_dir, "nothing to evaluate: give --traj/--gt-traj and/or "
                                   "--mesh/--gt-mesh")
     metrics = evaluate(traj, gt_traj, mesh, gt_mesh, options)
+    log_warnings(metrics, log)
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.with_name(f".tmp-{out_dir.name}-{os.getpid()}")
@@ -232,6 +261,38 @@ def _scan_ground_truth(reader: ScanReader, every: int) -> tuple[list, list, list
         if every >= 1 and (f.index + 1) % every == 0:
             held.append(f)
     return stamps, poses, held
+
+
+def _cameras(reader: ScanReader, stamps: list, scan_poses: list, gt_traj: Path | None,
+             o: EvalConfig) -> tuple[dict | None, str]:
+    """The ground-truth cameras that cull the ground-truth mesh, from ``gt_traj`` when given
+    (matched to the scan's frames by timestamp) else from the poses the scan carries; or None
+    and why not."""
+    if gt_traj is not None:
+        t_gt, p_gt = read_trajectory(gt_traj)
+        i_scan, i_gt = associate(np.asarray(stamps, float), t_gt, max_diff=o.max_time_diff)
+        if len(i_scan) == 0:
+            return None, f"no scan frame within {o.max_time_diff} s of a pose of {gt_traj}"
+        order = np.argsort(i_scan)  # DepthStream reads forward
+        frames, poses, source = i_scan[order], p_gt[i_gt[order]], f"gt_traj {gt_traj}"
+    elif scan_poses and all(p is not None for p in scan_poses):
+        frames, poses, source = np.arange(len(scan_poses)), np.stack(scan_poses), "scan"
+    else:
+        return None, "the scan carries no ground-truth poses and no --gt-traj was given"
+    stream = DepthStream(reader)
+    return {"poses": poses, "K": reader.info.K, "width": reader.info.width,
+            "height": reader.info.height, "depth": lambda j: stream(int(frames[j])),
+            "poses_from": source}, ""
+
+
+def source_gt_mesh(scan: Path) -> Path | None:
+    """The ground-truth mesh the scan's source carries (recorded by ingest), when it exists. A
+    damaged scan gives None here; reading its frames names the problem."""
+    try:
+        path = ScanReader(scan).info.raw.get("gt_mesh")
+    except InputError:
+        return None
+    return Path(path) if isinstance(path, str) and Path(path).is_file() else None
 
 
 def _rendering(held: list, traj: Path, field, cfg: Config, info) -> dict | None:
@@ -274,6 +335,27 @@ def _run_section(ws: Workspace, stats: Path, field, cfg: Config) -> tuple[dict, 
     return run, rows
 
 
+def _ground_truth_files(scan: Path, has_mesh: bool, gt_traj: Path | None, gt_mesh: Path | None,
+                        log: Callable[[str], None]) -> tuple[dict[str, Path], str | None]:
+    """The ground-truth files given (checked to exist), plus the mesh the source carries when
+    none is given; and where the mesh comes from (``argument``, ``source`` or None)."""
+    user = {k: Path(p) for k, p in (("gt_traj", gt_traj), ("gt_mesh", gt_mesh)) if p is not None}
+    for k, p in user.items():
+        if not p.is_file():
+            raise InputError(p, f"no such file ({k})")
+    if "gt_mesh" in user:
+        if not has_mesh:
+            log("eval: a ground-truth mesh was given but the mesh stage is not done: "
+                "no reconstruction metrics")
+        return user, "argument"
+    carried = source_gt_mesh(scan)
+    if carried is None:
+        return user, None
+    if has_mesh:
+        log(f"eval: ground-truth mesh from the scan's source: {carried}")
+    return {**user, "gt_mesh": carried}, "source"
+
+
 def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path | None = None,
         force: bool = False, log: Callable[[str], None] = print) -> dict:
     """Evaluate the workspace's results; outputs in ``WS/eval/``. Returns the metrics."""
@@ -284,13 +366,7 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
     stats = _done_artifact(ws, "slam", "stats")
     mesh = _done_artifact(ws, "mesh", "mesh")
     scan = _done_artifact(ws, "ingest", "scan")
-    user = {k: Path(p) for k, p in (("gt_traj", gt_traj), ("gt_mesh", gt_mesh)) if p is not None}
-    for k, p in user.items():
-        if not p.is_file():
-            raise InputError(p, f"no such file ({k})")
-    if "gt_mesh" in user and mesh is None:
-        log("eval: a ground-truth mesh was given but the mesh stage is not done: "
-            "no reconstruction metrics")
+    user, gt_mesh_from = _ground_truth_files(scan[0], mesh is not None, gt_traj, gt_mesh, log)
     inputs = {"trajectory": est[1], "model": model[1], "stats": stats[1], "scan": scan[1],
               "mesh": mesh[1] if mesh else None,
               **{k: sha256_file(p) for k, p in user.items()}}
@@ -306,14 +382,11 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
         if gt is None and has_gt:
             gt = tmp / names["gt_trajectory"]
             write_tum(gt, stamps, np.stack(gt_poses))
-        cams = None if not has_gt else {"poses": np.stack(gt_poses), "K": reader.info.K,
-                                        "width": reader.info.width,
-                                        "height": reader.info.height,
-                                        "depth": DepthStream(reader)}
+        cams, why = _cameras(reader, stamps, gt_poses, user.get("gt_traj"), cfg.eval)
         metrics = evaluate(est[0], gt, mesh[0] if mesh else None, user.get("gt_mesh"),
-                           cfg.eval, cams, seed=cfg.seed)
+                           cfg.eval, cams, seed=cfg.seed, no_cameras_why=why)
         metrics["inputs"].update(estimate_from=src, gt_traj_from="argument" if "gt_traj" in user
-                                 else ("scan" if has_gt else None))
+                                 else ("scan" if has_gt else None), gt_mesh_from=gt_mesh_from)
         if "gt_traj" not in user and has_gt:  # where it lies once the stage is in place
             metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
@@ -325,6 +398,7 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
 
     outcome = ws.run_stage("eval", scfg, inputs, body, force=force, log=log)
     metrics = json.loads((outcome.out_dir / ARTIFACTS["eval"]["metrics"]).read_text())
+    log_warnings(metrics, log)
     if not outcome.skipped:
         log(f"eval: {report.headline(metrics)}; report in "
             f"{outcome.out_dir / ARTIFACTS['eval']['report_html']}")

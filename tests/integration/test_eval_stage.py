@@ -174,3 +174,36 @@ def test_culling_to_cameras_enters_the_protocol(tmp_path):
     assert m["reconstruction"]["recall_pct"] > 99
     plain = evaluate(None, None, tmp_path / "front.ply", tmp_path / "gt.ply", o)
     assert plain["reconstruction"]["recall_pct"] < 50
+
+
+def test_eval_culls_with_gt_traj_when_the_scan_has_no_poses(tmp_path, capsys):
+    """A scan ingested without ground-truth poses (a ROS bag, say) plus --gt-traj: the ground
+    truth mesh is culled with those poses; without them eval warns, loudly and in the report."""
+    from tests.helpers import run_cli
+    from tests.integration.test_run_chain import FAST as CHAIN_FAST
+
+    scene = tiny_scene(tmp_path, frames=6, name="scene-nogt")
+    gt_traj = tmp_path / "gt.txt"
+    (scene / "groundtruth.txt").rename(gt_traj)
+    ws = tmp_path / "ws"
+    sets = [a for s in CHAIN_FAST + ["eval.recon_points=2000"] for a in ("--set", s)]
+    code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic", "--to", "mesh",
+                             *sets)
+    assert code == 0, err
+    code, out, err = run_cli(capsys, "eval", ws, "--gt-traj", gt_traj)
+    assert code == 0, err
+    m = json.loads((ws / "eval" / "metrics.json").read_text())
+    cull = m["reconstruction"]["protocol"]["gt_culling"]
+    assert isinstance(cull, dict), cull
+    assert cull["cameras"] == 6 and cull["poses_from"].startswith("gt_traj")
+    assert cull["depth_test"] and cull["faces_after"] < cull["faces_before"]
+    assert m["inputs"]["gt_mesh_from"] == "source" and m["warnings"] == []
+    assert "WARNING" not in out
+    code, out, err = run_cli(capsys, "eval", ws, "--force")  # no poses at all: cannot cull
+    assert code == 0, err
+    m = json.loads((ws / "eval" / "metrics.json").read_text())
+    assert m["reconstruction"]["protocol"]["gt_culling"].startswith("none: the scan carries no")
+    assert len(m["warnings"]) == 1 and "NOT culled" in m["warnings"][0]
+    assert "eval: WARNING: the ground-truth mesh is NOT culled" in out
+    assert "NOT culled" in (ws / "eval" / "report.md").read_text()
+    assert "NOT culled" in (ws / "eval" / "report.html").read_text()

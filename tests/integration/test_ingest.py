@@ -47,6 +47,7 @@ def test_ingest_round_trip_and_skip(tmp_path, capsys):
     meta = reader.info.raw
     assert meta["format"] == "tum" and meta["depth_scale"] == 5000
     assert len(meta["source_files"]) >= 8
+    assert meta["gt_mesh"] == str((scene / "mesh.ply").resolve())  # synth's ground-truth mesh
     assert (ws / "ingest" / "provenance.json").exists() and (ws / "config.yaml").exists()
     code, out, _ = run_cli(capsys, "ingest", scene, ws)
     assert code == 0 and "up to date" in out
