@@ -75,26 +75,42 @@ def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: in
     click.echo(f"synth: {res.frames} frames at {width}x{height} written to {res.root}")
 
 
+_INGEST_OPTIONS = (
+    click.option("--format", "fmt", default=None,
+                 type=click.Choice(["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd",
+                                    "redwood", "rosbag"]),
+                 help="Source layout (default: the recipe's, normally auto-detect)."),
+    click.option("--stride", type=int, default=None, help="Keep every N-th frame."),
+    click.option("--start", "first", type=int, default=None, help="First frame to keep."),
+    click.option("--end", type=int, default=None, help="One past the last frame to keep."),
+)
+
+
+def ingest_options(f):
+    """ingest's source options (``--format --stride --start --end``), on ``ingest`` and ``run``."""
+    for opt in reversed(_INGEST_OPTIONS):
+        f = opt(f)
+    return f
+
+
+def ingest_sets(fmt, stride, first, end) -> list[str]:
+    """The ``ingest.*`` overrides the source options stand for."""
+    return [f"ingest.{k}={v}" for k, v in
+            (("format", fmt), ("stride", stride), ("start", first), ("end", end)) if v is not None]
+
+
 @cli.command()
 @click.argument("src", type=click.Path(path_type=Path))
 @click.argument("ws", type=click.Path(path_type=Path))
-@click.option("--format", "fmt", default=None,
-              type=click.Choice(["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd",
-                                 "redwood", "rosbag"]),
-              help="Source layout (default: the recipe's, normally auto-detect).")
-@click.option("--stride", type=int, default=None, help="Keep every N-th frame.")
-@click.option("--start", type=int, default=None, help="First frame to keep.")
-@click.option("--end", type=int, default=None, help="One past the last frame to keep.")
+@ingest_options
 @recipe_opt
 @set_opt
 @force_opt
-def ingest(src, ws, fmt, stride, start, end, recipe, sets, force) -> None:
+def ingest(src, ws, fmt, stride, first, end, recipe, sets, force) -> None:
     """Convert the recording SRC into WS/ingest/scan.mcap."""
     from pipeline.stages import ingest as stage
 
-    extra = [f"ingest.{k}={v}" for k, v in
-             (("format", fmt), ("stride", stride), ("start", start), ("end", end)) if v is not None]
-    run_stage_command(ws, "ingest", recipe, sets, extra,
+    run_stage_command(ws, "ingest", recipe, sets, ingest_sets(fmt, stride, first, end),
                       lambda w, cfg, log: stage.run(w, cfg, src, force=force, log=log))
 
 
@@ -220,11 +236,14 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
 @click.option("--gt-traj", type=click.Path(path_type=Path), default=None,
               help="Ground-truth trajectory for eval (TUM; default: the scan's).")
 @click.option("--gt-mesh", type=click.Path(path_type=Path), default=None,
-              help="Ground-truth mesh for eval's reconstruction metrics.")
+              help="Ground-truth mesh for eval's reconstruction metrics (default: the one the "
+                   "source carries, e.g. synth's mesh.ply).")
+@ingest_options
 @recipe_opt
 @set_opt
 @force_opt
-def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, recipe, sets, force) -> None:
+def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, fmt, stride, first, end, recipe, sets,
+            force) -> None:
     """Run the stage chain ingest -> slam -> refine -> mesh -> texture -> eval on recording SRC
     into workspace WS, skipping stages that are up to date. SRC may be left out with --from after
     ingest."""
@@ -234,7 +253,7 @@ def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, recipe, sets, force) -
         raise click.UsageError("give at most two paths: [SRC] WS")
     src, ws = (None, paths[0]) if len(paths) == 1 else paths
     workspace = Workspace(ws)
-    extra = (f"device={device}",) if device else ()
+    extra = ((f"device={device}",) if device else ()) + tuple(ingest_sets(fmt, stride, first, end))
     cfg = resolve_config(workspace, recipe, tuple(sets) + extra)
     if src is None and (start is None or start == "ingest"):
         rec = workspace.record("ingest") if workspace.manifest_path.exists() else None
@@ -268,11 +287,18 @@ def pretrain_encoder(out: Path, recipe: Path | None, sets) -> None:
 
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
-def status(ws: Path) -> None:
+@click.option("--json", "as_json", is_flag=True,
+              help="Print the rows as JSON (a list of objects, one per stage) instead.")
+def status(ws: Path, as_json: bool) -> None:
     """Print the table of stages of workspace WS."""
     workspace = Workspace(ws)
     workspace.require_existing()
     rows = workspace.status_rows()
+    if as_json:
+        import json
+
+        click.echo(json.dumps(rows, indent=2))
+        return
     click.echo(f"{'stage':<8} {'status':<12} {'key':<13} {'wall s':>8}  ended / error")
     for r in rows:
         wall = f"{r['wall_s']:.1f}" if r["wall_s"] is not None else ""

@@ -24,20 +24,42 @@ def _ended(ws):
 def test_run_chain_then_rerun_does_nothing(tmp_path, capsys):
     scene = tiny_scene(tmp_path, frames=6)
     ws = tmp_path / "ws"
-    code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic",
-                             "--gt-mesh", scene / "mesh.ply", *_sets())
+    # no --gt-mesh: the ground truth a synth scene carries (mesh.ply) is used by default
+    code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic", *_sets())
     assert code == 0, err
     first = _ended(ws)
     metrics = json.loads((ws / "eval" / "metrics.json").read_text())
     assert metrics["reconstruction"] is not None and metrics["ate"]["matched"] == 6
+    assert metrics["inputs"]["gt_mesh_from"] == "source"
+    assert metrics["reconstruction"]["protocol"]["gt_culling"]["poses_from"] == "scan"
     assert metrics["inputs"]["estimate_from"] == "refine"
     for stage in ("ingest", "slam", "refine", "mesh", "texture", "eval"):
         assert first[stage][0] == "done", (stage, first)
     assert (ws / "eval" / "report.html").exists()
     # the workspace alone: ingest is done, so the chain starts after it; nothing is rerun
-    code, out, err = run_cli(capsys, "run", ws, "--gt-mesh", scene / "mesh.ply")
+    code, out, err = run_cli(capsys, "run", ws)
     assert code == 0, err
     assert _ended(ws) == first
+    code, out, err = run_cli(capsys, "status", ws, "--json")
+    assert code == 0, err
+    rows = {r["stage"]: r for r in json.loads(out)}
+    assert rows["eval"]["status"] == "done" and rows["slam"]["wall_s"] > 0
+
+
+def test_run_passes_ingest_options(tmp_path, capsys):
+    from pipeline.mcap_io import ScanReader
+
+    scene = tiny_scene(tmp_path, frames=6)
+    ws = tmp_path / "ws"
+    code, out, err = run_cli(capsys, "run", scene, ws, "--recipe", "synthetic", "--to", "ingest",
+                             "--format", "tum", "--stride", "2", "--start", "1", "--end", "6")
+    assert code == 0, err
+    info = ScanReader(ws / "ingest" / "scan.mcap").info
+    assert info.num_frames == 3 and info.format == "tum"  # frames 1, 3, 5
+    assert info.raw["selection"]["stride"] == 2 and info.raw["selection"]["start"] == 1
+    code, out, err = run_cli(capsys, "run", scene, tmp_path / "ws2", "--to", "ingest",
+                             "--format", "replica")
+    assert code == 2, err  # the layout asked for, not auto-detection
 
 
 def test_run_needs_a_source_for_a_fresh_workspace(tmp_path, capsys):
