@@ -2,6 +2,7 @@
 no work, and an external ``dask scheduler`` / ``dask worker`` pair."""
 
 import json
+import logging
 import os
 
 import yaml
@@ -43,6 +44,8 @@ def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
     assert [rows[n]["status"] for n in "abc"] == ["done", "done", "failed"]
     assert "cannot decode image" in rows["c"]["error"] and rows["a"]["error"] == ""
     assert rows["a"]["ate_rmse_m"] is not None and rows["a"]["wall_s"] > 0
+    assert rows["a"]["f1_pct"] is not None  # synth's mesh.ply: ground truth the source carries
+    assert rows["c"]["exit_status"] == 2 and rows["c"]["log_tail"]  # the child's CLI error exit
     assert rows["b"]["ate_rmse_m"] is None  # no eval stage in b's range
     md = (root / "batch_summary.md").read_text()
     assert "| c | failed |" in md and "cannot decode image" in md
@@ -53,6 +56,106 @@ def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
     code, out, err = run_cli(capsys, "batch", spec, "--out", root)
     assert code == 2
     assert {n: _stages(root / n) for n in "ab"} == first  # the rerun did no work
+    again = {r["name"]: r for r in json.loads((root / "batch_summary.json").read_text())["scans"]}
+    assert again["a"]["wall_s"] == rows["a"]["wall_s"]  # the compute time, not the rerun's
+
+
+class _WorkerDeaths(logging.Handler):
+    """Collects what distributed logs about worker processes that died or were restarted (the
+    nannies of a LocalCluster log in this process)."""
+
+    WORDS = ("killed by", "exited with status", "restarting", "died", "killedworker", "malloc",
+             "heap")
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.lines = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if any(w in msg.lower() for w in self.WORDS) and "signal 15" not in msg:  # 15: shutdown
+            self.lines.append(msg)
+
+
+def test_batch_runs_mesh_and_texture_in_child_processes(tmp_path, capsys):
+    """Two scans through mesh, texture and eval on the embedded cluster: every stage runs in a
+    child process's main thread (clean_mesh refuses any other thread), no worker aborts, and the
+    ground truth comes from the batch file's gt_mesh / gt_traj (relative to it) or, for a synth
+    scene, from its source."""
+    scenes = [tiny_scene(tmp_path, frames=4, name=n) for n in ("a", "b")]
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    (scenes[0] / "mesh.ply").rename(gt / "a.ply")  # a's source carries no mesh any more
+    (scenes[0] / "groundtruth.txt").rename(gt / "a_traj.txt")  # nor ground-truth poses
+    spec = _batch_file(tmp_path, [_scan("a", scenes[0], gt_mesh="gt/a.ply",
+                                        gt_traj="gt/a_traj.txt"), _scan("b", scenes[1])],
+                       workers=2)
+    root = tmp_path / "out"
+    deaths = _WorkerDeaths()
+    logger = logging.getLogger("distributed")
+    logger.addHandler(deaths)
+    try:
+        code, out, err = run_cli(capsys, "batch", spec, "--out", root)
+    finally:
+        logger.removeHandler(deaths)
+    assert code == 0, out + err
+    assert deaths.lines == []
+    rows = {r["name"]: r for r in json.loads((root / "batch_summary.json").read_text())["scans"]}
+    for name in "ab":
+        assert rows[name]["status"] == "done" and rows[name]["exit_status"] == 0, rows[name]
+        assert rows[name]["f1_pct"] is not None and rows[name]["ate_rmse_m"] is not None
+        stages = _stages(root / name)
+        assert all(stages[s]["status"] == "done" for s in ("mesh", "texture", "eval"))
+        log = (root / name / "logs" / "batch.log").read_text()
+        assert "run: mesh" in log and "run: texture" in log  # the child's output
+    metrics = json.loads((root / "a" / "eval" / "metrics.json").read_text())
+    assert metrics["inputs"]["gt_mesh_from"] == "argument" and metrics["warnings"] == []
+    assert metrics["reconstruction"]["protocol"]["gt_culling"]["cameras"] == 4
+    b = json.loads((root / "b" / "eval" / "metrics.json").read_text())
+    assert b["inputs"]["gt_mesh_from"] == "source"
+
+
+def test_batch_records_a_scan_whose_child_is_killed(tmp_path, capsys):
+    """The child of one scan dies by SIGKILL in its slam stage: that scan is failed with its exit
+    status and log tail, the other finishes, the batch exits non-zero."""
+    import signal
+    import threading
+    import time
+
+    scenes = [tiny_scene(tmp_path, frames=4, name=n) for n in ("quick", "slow")]
+    slow = _scan("slow", scenes[1], to="slam")
+    slow["overrides"] = FAST + ["mapping.iters_first=1000000"]  # never ends on its own
+    spec = _batch_file(tmp_path, [_scan("quick", scenes[0], to="slam"), slow], workers=2)
+    root = tmp_path / "out"
+    killed = []
+
+    def kill_slow():
+        manifest, deadline = root / "slow" / "manifest.json", time.time() + 120
+        while time.time() < deadline:
+            try:
+                rec = json.loads(manifest.read_text())["stages"].get("slam", {})
+            except (OSError, ValueError):
+                rec = {}
+            if rec.get("status") == "running":  # the child's pid, in its slam stage
+                assert rec["pid"] != os.getpid()
+                os.kill(rec["pid"], signal.SIGKILL)
+                killed.append(rec["pid"])
+                return
+            time.sleep(0.05)
+
+    watcher = threading.Thread(target=kill_slow)
+    watcher.start()
+    code, out, err = run_cli(capsys, "batch", spec, "--out", root)
+    watcher.join()
+    assert killed
+    assert_one_line_error(code, err, "1 scan(s) failed", "slow")
+    rows = {r["name"]: r for r in json.loads((root / "batch_summary.json").read_text())["scans"]}
+    assert rows["quick"]["status"] == "done"
+    assert rows["slow"]["status"] == "failed" and rows["slow"]["exit_status"] == -9
+    assert "killed by signal 9 (SIGKILL)" in rows["slow"]["error"]
+    assert any("slam" in ln for ln in rows["slow"]["log_tail"])
+    md = (root / "batch_summary.md").read_text()
+    assert "## slow: the end of its log, killed by signal 9 (SIGKILL)" in md
 
 
 def test_batch_file_errors_name_the_file(tmp_path, capsys):
