@@ -240,10 +240,11 @@ class SparseVolume(nn.Module):
         vox = self._voxel_index()
         if len(vox) and points.shape[0] and native.usable(self.embeddings, points):
             pos = vox.find_points(points, self.voxel_size)
-            idx = torch.nonzero(pos >= 0).squeeze(1)
+            valid = pos >= 0
+            idx = torch.nonzero(valid).squeeze(1)
             feat = native.trilerp(self.embeddings, points.index_select(0, idx), vox.rows,
                                   pos.index_select(0, idx), self.voxel_size)
-            return feat, idx, pos >= 0
+            return feat, idx, valid
         base, frac, finite = point_voxels(points, self.voxel_size)
         if len(vox) == 0 or points.shape[0] == 0:
             valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
