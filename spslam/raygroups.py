@@ -17,28 +17,18 @@ with torch's own threads (``slam.threads``).
 
 from __future__ import annotations
 
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
+from .threads import GrowingPool
 from .timing import NULL_TIMERS, Timers
 
 __all__ = ["grouped_backward"]
 
-_pool: ThreadPoolExecutor | None = None
-_lock = threading.Lock()
-
-
-def _executor(n: int) -> ThreadPoolExecutor:
-    global _pool
-    with _lock:
-        if _pool is None or _pool._max_workers < n:
-            _pool = ThreadPoolExecutor(max_workers=n, thread_name_prefix="spslam-rays")
-        return _pool
+_pool = GrowingPool("spslam-rays")
 
 
 def _bounds(n: int, groups: int) -> list[tuple[int, int]]:
@@ -84,7 +74,7 @@ def grouped_backward(n_rays: int, groups: int, loss_fn: Callable[[int, int], Ten
             if threads == 1 or any(p.device.type != "cpu" for p in params):
                 results = [work(p) for p in parts]
             else:
-                results = list(_executor(min(len(parts), threads)).map(work, parts))
+                results = list(_pool.get(min(len(parts), threads)).map(work, parts))
         finally:
             torch.set_num_threads(threads)
     wall = time.perf_counter() - t0

@@ -29,11 +29,12 @@ import subprocess
 import tempfile
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
 from torch import Tensor
+
+from ..threads import GrowingPool
 
 __all__ = ["available", "usable", "set_enabled", "use", "voxel_find", "trilerp", "triplane"]
 
@@ -41,7 +42,7 @@ _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-fPIC", "-shared", "-fno-strict-aliasing"]
 _lock = threading.Lock()
 _state: dict = {"lib": None, "tried": False, "enabled": os.environ.get("SPSLAM_NATIVE", "1") != "0"}
-_pool: ThreadPoolExecutor | None = None
+_pool = GrowingPool("spslam-native")
 _MIN_SPLIT = 4096  # points below which one thread does the work
 
 
@@ -154,15 +155,13 @@ def _ptr(t: Tensor) -> int:
 
 def _split(n: int, call, grain: int = _MIN_SPLIT) -> None:
     """``call(lo, hi)`` over [0, n) in one range per thread (ranges of at least ``grain``)."""
-    global _pool
     k = max(1, min(torch.get_num_threads(), n // max(grain, 1)))
     if k == 1:
         call(0, n)
         return
-    if _pool is None or _pool._max_workers < k:
-        _pool = ThreadPoolExecutor(max_workers=k, thread_name_prefix="spslam-native")
+    pool = _pool.get(k)
     bounds = [n * i // k for i in range(k + 1)]
-    for f in [_pool.submit(call, bounds[i], bounds[i + 1]) for i in range(k)]:
+    for f in [pool.submit(call, bounds[i], bounds[i + 1]) for i in range(k)]:
         f.result()
 
 
