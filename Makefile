@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
-.PHONY: install sysdeps test demo bench bench-quick bench-ingest bench-slam bench-pipeline \
+.PHONY: install sysdeps test lint demo bench bench-quick bench-ingest bench-slam bench-pipeline \
 	bench-priors bench-ba-floor pretrain-encoder clean
 
 install: sysdeps $(BIN)/spslam-pipeline
@@ -19,13 +19,19 @@ sysdeps:
 $(BIN)/spslam-pipeline: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,dev]'
 	@touch $@
 
 # test and demo build the environment first when it is missing (a fresh clone needs no
 # `make install` before them); an existing one is reused unless pyproject.toml changed.
 test: install
 	$(BIN)/pytest -q
+
+# ruff (style, imports, bugbear, complexity) and mypy (types, unreachable code); config in
+# pyproject.toml
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 demo: install
 	@[ -d demo/scene ] || $(BIN)/spslam-pipeline synth demo/scene --frames 60 --width 320 --height 240

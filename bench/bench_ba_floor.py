@@ -22,18 +22,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
+# this checkout's pipeline and spslam, and the benchmarks' helpers, first on the path
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pipeline.mcap_io import ScanReader  # noqa: E402
-from pipeline.models import setup_torch  # noqa: E402
-from spslam.geometry import matrix_to_pose7  # noqa: E402
-from spslam.metrics import ate  # noqa: E402
-from spslam.slam import SpSlam  # noqa: E402
+from benchlib import bench_main, ingested
 
-sys.path.insert(0, str(HERE))
-
-from benchlib import bench_main, ingested  # noqa: E402
+from pipeline.mcap_io import ScanReader
+from pipeline.models import setup_torch
+from spslam.geometry import matrix_to_pose7
+from spslam.metrics import ate
+from spslam.slam import SpSlam
 
 CURVE_EVERY = 50
 
@@ -42,7 +41,7 @@ class GroundTruthEntry(SpSlam):
     """The SLAM loop with tracking replaced by the ground truth: frame k enters at
     ``T_gt(0)^-1 T_gt(k)``; mapping (and its pose optimisation) runs as configured."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.first_inv: np.ndarray | None = None
 

@@ -22,17 +22,17 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
+# this checkout's pipeline and spslam, and the benchmarks' helpers, first on the path
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import bench_main, profile_table, source  # noqa: E402
+from benchlib import bench_main, profile_table, source
 
-from pipeline.recipes import load_recipe  # noqa: E402
-from pipeline.runner import run_chain  # noqa: E402
-from pipeline.trajectory import read_tum  # noqa: E402
-from pipeline.workspace import Workspace  # noqa: E402
-from spslam.metrics import ate  # noqa: E402
+from pipeline.recipes import load_recipe
+from pipeline.runner import run_chain
+from pipeline.trajectory import read_tum
+from pipeline.workspace import Workspace
+from spslam.metrics import ate
 
 COLUMNS = [("case", "case"), ("seed", "seed"), ("frames", "frames"), ("ATE cm", "ate_rmse_cm"),
            ("ATE sd", "ate_rmse_cm_std"), ("slam ATE cm", "slam_ate_rmse_cm"),

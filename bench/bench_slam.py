@@ -19,17 +19,16 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
+# this checkout's pipeline and spslam, and the benchmarks' helpers, first on the path
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pipeline.mcap_io import ScanReader  # noqa: E402
-from pipeline.stages import slam  # noqa: E402
-from pipeline.trajectory import read_tum  # noqa: E402
-from spslam.metrics import ate  # noqa: E402
+from benchlib import bench_main, ingested, profile_table
 
-sys.path.insert(0, str(HERE))
-
-from benchlib import bench_main, ingested, profile_table  # noqa: E402
+from pipeline.mcap_io import ScanReader
+from pipeline.stages import slam
+from pipeline.trajectory import read_tum
+from spslam.metrics import ate
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:
@@ -51,7 +50,8 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
         "case": name, "recipe": case["recipe"], "overrides": sets, "frames": res.frames,
         "ate_rmse_cm": round(err.rmse * 100, 3), "ate_max_cm": round(err.max * 100, 3),
         "fps": round(res.frames / wall, 3), "wall_s": round(wall, 1),
-        "track_ms_per_iter": s.get("track_ms_per_iter"), "map_ms_per_iter": s.get("map_ms_per_iter"),
+        "track_ms_per_iter": s.get("track_ms_per_iter"),
+        "map_ms_per_iter": s.get("map_ms_per_iter"),
         "voxels": s.get("voxels"), "model_mb": s.get("model_mb"), "pixeldb_mb": s.get("pixeldb_mb"),
         "steady_fps": s.get("steady_fps"), "frame_ms_per_hundred": s.get("frame_ms_per_hundred"),
         "profile_ms_per_frame": s.get("profile_ms_per_frame"),

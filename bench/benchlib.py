@@ -83,7 +83,8 @@ def _seed_list(text: str) -> list[int]:
     try:
         seeds = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--seeds wants comma-separated integers, got '{text}'")
+        raise argparse.ArgumentTypeError(
+            f"--seeds wants comma-separated integers, got '{text}'") from None
     if not seeds:
         raise argparse.ArgumentTypeError("--seeds is empty")
     return seeds

@@ -106,7 +106,8 @@ def write_archive(ws: Workspace, out: Path) -> ArchiveInfo:
         vers = json.dumps(versions(), indent=2, sort_keys=True).encode()
         small = [(MANIFEST, ws.manifest_path.read_bytes()), (CONFIG, ws.config_path.read_bytes()),
                  (VERSIONS, vers)]
-        members = [(n, c, hashlib.sha256(c).hexdigest()) for n, c in small]
+        members: list[tuple[str, bytes | Path, str]] = [
+            (n, c, hashlib.sha256(c).hexdigest()) for n, c in small]
         members += _stage_members(ws, manifest)
         sums = "".join(f"{digest}  {name}\n" for name, _, digest in members)
         write_archive_file(out, [(n, c) for n, c, _ in members] + [(SUMS, sums.encode())])

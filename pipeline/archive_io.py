@@ -3,20 +3,21 @@
 Reading streams the archive once and refuses, before any byte of it is used, a member whose name
 is not a clean relative path (absolute, a ``..`` component, an empty segment, not normalised), a
 symbolic or hard link (whatever it points to), a device file or FIFO, anything that is not a
-regular file or folder, a name that appears twice, or a size over ``max_bytes``. Each refusal is an :class:`ArchiveError` naming the archive and the member.
+regular file or folder, a name that appears twice, or a size over ``max_bytes``. Each refusal is
+an :class:`ArchiveError` naming the archive and the member.
 Extraction writes regular files only, below the destination, never through an existing link.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
-import contextlib
 import os
 import posixpath
 import tarfile
 from pathlib import Path, PurePosixPath
-from typing import BinaryIO, Callable, Iterator
+from typing import IO, AbstractSet, Callable, Iterator
 
 import zstandard
 
@@ -60,7 +61,7 @@ def _fail(archive: Path, name: str, problem: str) -> ArchiveError:
 
 
 def iter_files(archive: Path, max_bytes: int = MAX_MEMBER_BYTES
-               ) -> Iterator[tuple[str, BinaryIO]]:
+               ) -> Iterator[tuple[str, IO[bytes]]]:
     """``(name, stream)`` for every regular file of ``archive``, in order, after safety checks.
 
     Each stream must be consumed before the next member is asked for (the archive is read once).
@@ -77,8 +78,9 @@ def iter_files(archive: Path, max_bytes: int = MAX_MEMBER_BYTES
             if problem:
                 raise _fail(archive, m.name, problem)
             seen.add(m.name)
-            if m.isreg():
-                yield m.name, tar.extractfile(m)
+            stream = tar.extractfile(m) if m.isreg() else None
+            if stream is not None:
+                yield m.name, stream
 
 
 @contextlib.contextmanager
@@ -95,7 +97,7 @@ def readable(archive: Path) -> Iterator[None]:
         raise ArchiveError(f"{archive}: not a readable .tar.zst archive ({detail})") from None
 
 
-def _copy(stream: BinaryIO, sink: Callable[[bytes], object]) -> str:
+def _copy(stream: IO[bytes], sink: Callable[[bytes], object]) -> str:
     h = hashlib.sha256()
     while block := stream.read(_CHUNK):
         h.update(block)
@@ -103,8 +105,8 @@ def _copy(stream: BinaryIO, sink: Callable[[bytes], object]) -> str:
     return h.hexdigest()
 
 
-def read_archive(archive: Path, keep: set[str] = frozenset(), max_bytes: int = MAX_MEMBER_BYTES
-                 ) -> tuple[dict[str, str], dict[str, bytes]]:
+def read_archive(archive: Path, keep: AbstractSet[str] = frozenset(),
+                 max_bytes: int = MAX_MEMBER_BYTES) -> tuple[dict[str, str], dict[str, bytes]]:
     """sha256 of every file member, and the bytes of the members named in ``keep``."""
     hashes, kept = {}, {}
     with readable(archive):
@@ -131,7 +133,7 @@ def extract(archive: Path, dest: Path, names: set[str] | None = None,
     return out
 
 
-def _extract_one(archive: Path, dest: Path, base: Path, name: str, stream: BinaryIO) -> Path:
+def _extract_one(archive: Path, dest: Path, base: Path, name: str, stream: IO[bytes]) -> Path:
     """Write one member's stream to ``base / name`` (never outside ``base``, never through a
     link); its path."""
     target = base / name

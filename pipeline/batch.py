@@ -23,7 +23,7 @@ import time
 import uuid
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from pipeline.batch_spec import BatchSpec, ScanSpec
 from pipeline.cluster import GPU, open_client
@@ -114,7 +114,8 @@ def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | Non
 def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
     """Submit a scan's tasks, each depending on the one before; returns their futures."""
     device = scan.config().device
-    futures, tag = [], uuid.uuid4().hex[:8]
+    futures: list = []
+    tag = uuid.uuid4().hex[:8]
     for stages, res in segments(scan.stages(), device):
         futures.append(client.submit(run_segment, asdict(scan), str(root), stages,
                                      futures[-1] if futures else None,
@@ -124,7 +125,7 @@ def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
 
 
 def _row(scan: ScanSpec, root: Path, future) -> dict:
-    row = {"name": scan.name, "workspace": str(root / scan.name), "status": "done",
+    row: dict[str, Any] = {"name": scan.name, "workspace": str(root / scan.name), "status": "done",
            "ate_rmse_m": None, "f1_pct": None, "wall_s": None, "batch_s": None,
            "exit_status": None, "error": "", "log_tail": []}
     if future.status == "finished":
@@ -176,7 +177,7 @@ def run_batch(spec: BatchSpec, root: Path, scheduler: str = "local",
     with open_client(scheduler, spec, needs_gpu) as client:
         echo(f"batch: {len(spec.scans)} scans on {scheduler}")
         tasks = {s.name: submit_scan(client, s, root, spec.retries) for s in spec.scans}
-        last = {fs[-1]: s for s, fs in zip(spec.scans, tasks.values())}
+        last = {fs[-1]: s for s, fs in zip(spec.scans, tasks.values(), strict=True)}
         rows: dict[str, dict] = {}
         while len(rows) < len(last):
             open_ = [f for f, s in last.items() if s.name not in rows]

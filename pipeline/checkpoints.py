@@ -52,7 +52,10 @@ def list_checkpoints(folder: Path) -> list[Path]:
 
 
 def step_of(path: Path) -> int:
-    return int(_NAME.match(path.name).group(1))
+    m = _NAME.match(path.name)
+    if m is None:
+        raise ValueError(f"{path}: not a checkpoint file name")
+    return int(m.group(1))
 
 
 STRUCTURE_ERRORS = (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError)

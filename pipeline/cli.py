@@ -132,8 +132,8 @@ def ingest(src, ws, fmt, stride, first, end, recipe, sets, force) -> None:
 @cli.command()
 @click.argument("ws", type=click.Path(path_type=Path))
 @click.option("--device", default=None, metavar="cpu|cuda|cuda:N",
-              help=f"Torch device: cpu, cuda or cuda:N (default: the config's, {_default('device')} "
-                   "in the base recipe).")
+              help="Torch device: cpu, cuda or cuda:N (default: the config's, "
+                   f"{_default('device')} in the base recipe).")
 @recipe_opt
 @set_opt
 @force_opt
@@ -252,8 +252,8 @@ def eval_cmd(ws, gt_traj, gt_mesh, traj, mesh, out, align, recipe, sets, force) 
 @click.option("--to", "stop", default=None, type=click.Choice(STAGES),
               help="Last stage to run (default: eval).")
 @click.option("--device", default=None, metavar="cpu|cuda|cuda:N",
-              help=f"Torch device: cpu, cuda or cuda:N (default: the config's, {_default('device')} "
-                   "in the base recipe).")
+              help="Torch device: cpu, cuda or cuda:N (default: the config's, "
+                   f"{_default('device')} in the base recipe).")
 @click.option("--gt-traj", type=click.Path(path_type=Path), default=None,
               help="Ground-truth trajectory for eval (TUM; default: the scan's).")
 @click.option("--gt-mesh", type=click.Path(path_type=Path), default=None,

@@ -16,7 +16,6 @@ from spslam.config import Config
 from spslam.field import SceneField
 from spslam.pixeldb import PixelDB
 
-
 _FIT_ERRORS = (RuntimeError, KeyError, TypeError, ValueError, AttributeError, IndexError)
 
 

@@ -40,7 +40,8 @@ class PretrainOutputs:
 
 
 def _smoothed(y: list[float], k: int = 25) -> list[float]:
-    out, acc = [], []
+    out: list[float] = []
+    acc: list[float] = []
     for v in y:
         acc = (acc + [v])[-k:]
         out.append(sum(acc) / len(acc))

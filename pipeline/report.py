@@ -18,10 +18,10 @@ from typing import Sequence
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from pipeline.workspace import ARTIFACTS  # noqa: E402
+from pipeline.workspace import ARTIFACTS
 
 __all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors",
            "plot_refine_losses", "plot_texture_preview", "plot_curves", "write_report",
@@ -62,7 +62,7 @@ def plot_trajectory(path: Path, est_xyz, gt_xyz, title: str = "Trajectory") -> P
     """
     est, gt = np.asarray(est_xyz, float), np.asarray(gt_xyz, float)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
-    for ax, (a, b), name in zip(axes, _view_axes(gt), ("top view", "side view")):
+    for ax, (a, b), name in zip(axes, _view_axes(gt), ("top view", "side view"), strict=True):
         ax.plot(gt[:, a], gt[:, b], "-", color="0.3", lw=1.6, label="ground truth")
         ax.plot(est[:, a], est[:, b], "-", color="tab:red", lw=1.2, label="estimate (aligned)")
         ax.plot(gt[:1, a], gt[:1, b], "o", color="tab:green", ms=5, label="start")

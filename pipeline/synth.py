@@ -16,8 +16,8 @@ Output of :func:`generate` (timestamps ``1000 + i / fps`` with 6 decimals, the s
     mesh.ply (ground-truth mesh, world frame, vertex colours)  synth.json (options, seed, version)
 
 The clean mode writes the exact render (depth rounded to the PNG grid only). ``noise=True`` adds a
-Kinect-like model: depth-dependent Gaussian noise, disparity quantisation, dropouts at grazing angles,
-at depth edges and in random holes, colour noise and a slow exposure drift.
+Kinect-like model: depth-dependent Gaussian noise, disparity quantisation, dropouts at grazing
+angles, at depth edges and in random holes, colour noise and a slow exposure drift.
 """
 
 from __future__ import annotations
@@ -63,13 +63,15 @@ class SynthOptions:
     fps: float = 30.0
 
     def __post_init__(self):
-        if self.frames < 1 or self.width < 8 or self.height < 8 or self.seed < 0 or not self.fps > 0:
+        if (self.frames < 1 or self.width < 8 or self.height < 8 or self.seed < 0
+                or not self.fps > 0):
             raise ValueError(f"invalid synth options: {self}")
 
 
 @dataclass(frozen=True)
 class SynthResult:
-    """Where :func:`generate` wrote the sequence; ``intrinsics`` is the content of intrinsics.json."""
+    """Where :func:`generate` wrote the sequence; ``intrinsics`` is the content of
+    intrinsics.json."""
 
     root: Path
     frames: int
@@ -100,24 +102,28 @@ def _waves(rng: np.random.Generator, harmonics, amp: tuple[float, float], dims: 
 
 
 def _eval_waves(waves: tuple, t: np.ndarray) -> np.ndarray:
-    """(N, dims) values at times t (N,) of a :func:`_waves` term; harmonic k has period PATH_PERIOD / k."""
+    """(N, dims) values at times t (N,) of a :func:`_waves` term; harmonic k has period
+    PATH_PERIOD / k."""
     k, amp, ph = waves
     return np.einsum("ck,nck->nc", amp, np.sin(2 * np.pi / PATH_PERIOD * k * t[:, None, None] + ph))
 
 
 def _path_params(rng: np.random.Generator) -> dict:
-    """Seeded amplitudes and phases of the periodic path (positions in metres, angles in radians)."""
+    """Seeded amplitudes and phases of the periodic path (positions in metres, angles in
+    radians)."""
     return {
         "dir": float(rng.choice([-1.0, 1.0])), "phase": rng.uniform(0, 2 * np.pi),
         "radius": np.array([rng.uniform(0.55, 0.8), rng.uniform(0.35, 0.5)]),
         "height": rng.uniform(1.3, 1.5),
         "drift": _waves(rng, [2, 3], (0.03, 0.08)),  # slow wandering of the loop
-        "shake": _waves(rng, rng.choice(np.arange(7, 16), 3, replace=False), (0.002, 0.005)),  # hand tremor
+        # hand tremor
+        "shake": _waves(rng, rng.choice(np.arange(7, 16), 3, replace=False), (0.002, 0.005)),
         "lead": rng.uniform(1.3, 1.9),  # how far (radians) the target runs ahead of the camera
         "lead_wave": _waves(rng, [2], (0.05, 0.15), dims=1),
         "target_r": np.array([rng.uniform(1.6, 2.0), rng.uniform(1.3, 1.6)]),
         "target_z": rng.uniform(0.6, 0.9), "target_wave": _waves(rng, [3], (0.1, 0.2), dims=1),
-        "jitter": _waves(rng, rng.choice(np.arange(4, 12), 3, replace=False), tuple(np.radians([0.3, 0.7]))),
+        "jitter": _waves(rng, rng.choice(np.arange(4, 12), 3, replace=False),
+                         tuple(np.radians([0.3, 0.7]))),
     }
 
 
@@ -143,7 +149,8 @@ def _look_at(pos: np.ndarray, target: np.ndarray, jitter: np.ndarray) -> np.ndar
     r = np.cross(f, [0.0, 0.0, 1.0])
     r /= np.linalg.norm(r, axis=1, keepdims=True)
     d = np.cross(f, r)
-    jit = Rotation.from_euler("zxy", jitter).as_matrix()  # about camera z (roll), x (pitch), y (yaw)
+    # about camera z (roll), x (pitch), y (yaw)
+    jit = Rotation.from_euler("zxy", jitter).as_matrix()
     poses = np.tile(np.eye(4), (len(pos), 1, 1))
     poses[:, :3, :3] = np.stack([r, d, f], axis=2) @ jit
     poses[:, :3, 3] = pos
@@ -167,7 +174,8 @@ def camera_poses(seed: int, times: np.ndarray, rc: o3d.t.geometry.RaycastingScen
 
 
 def path_steps(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Translation (m) and rotation angle (degrees) between consecutive poses (N, 4, 4): two (N-1,)."""
+    """Translation (m) and rotation angle (degrees) between consecutive poses (N, 4, 4): two
+    (N-1,)."""
     step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     rel = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
     return step, np.degrees(Rotation.from_matrix(rel).magnitude())
@@ -193,10 +201,12 @@ def parse_pose_line(line: str) -> np.ndarray:
 
 
 def pixel_rays(intr: dict) -> np.ndarray:
-    """Camera-frame ray directions (H, W, 3) with z = 1: pixel (u, v) -> ((u-cx)/fx, (v-cy)/fy, 1)."""
+    """Camera-frame ray directions (H, W, 3) with z = 1: pixel (u, v) -> ((u-cx)/fx, (v-cy)/fy,
+    1)."""
     u, v = np.meshgrid(np.arange(intr["width"], dtype=np.float64),
                        np.arange(intr["height"], dtype=np.float64))
-    return np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"], np.ones_like(u)], axis=2)
+    return np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"],
+                     np.ones_like(u)], axis=2)
 
 
 def render(scene: Scene, rc: o3d.t.geometry.RaycastingScene, pose: np.ndarray, rays: np.ndarray):
@@ -205,8 +215,10 @@ def render(scene: Scene, rc: o3d.t.geometry.RaycastingScene, pose: np.ndarray, r
     Returns ``depth`` (H, W) float64 z-depth in metres (0 where nothing is hit), ``rgb`` (H, W, 3)
     float64 in [0, 1], and ``cos_inc`` (H, W): |cos| of the angle between ray and surface normal."""
     h, w, _ = rays.shape
-    dirs = np.einsum("nc,kc->nk", rays.reshape(-1, 3), pose[:3, :3])  # R @ ray (einsum: no BLAS threads)
-    cast = np.concatenate([np.broadcast_to(pose[:3, 3], dirs.shape), dirs], axis=1).astype(np.float32)
+    # R @ ray (einsum: no BLAS threads)
+    dirs = np.einsum("nc,kc->nk", rays.reshape(-1, 3), pose[:3, :3])
+    cast = np.concatenate([np.broadcast_to(pose[:3, 3], dirs.shape), dirs],
+                          axis=1).astype(np.float32)
     hit = rc.cast_rays(o3d.core.Tensor(cast))
     t_hit = hit["t_hit"].numpy().astype(np.float64)
     gid = hit["geometry_ids"].numpy()
@@ -217,7 +229,7 @@ def render(scene: Scene, rc: o3d.t.geometry.RaycastingScene, pose: np.ndarray, r
     valid = np.flatnonzero(ok)
     order = valid[np.argsort(gid[valid], kind="stable")]  # pixels grouped by object
     ids, starts = np.unique(gid[order], return_index=True)
-    for k, sel in zip(ids, np.split(order, starts[1:])):
+    for k, sel in zip(ids, np.split(order, starts[1:]), strict=True):
         rgb[sel] = surface_colour(scene, int(k), pts[sel], normals[sel])
     cos_inc = np.abs(np.einsum("nc,nc->n", normals, dirs)) / np.linalg.norm(dirs, axis=1)
     depth = np.where(ok, t_hit, 0.0)
@@ -235,7 +247,8 @@ def _edge_mask(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
                    for y, x in ((0, 1), (2, 1), (1, 0), (1, 2))], axis=0)
     edge = diff > 0.03 + 0.01 * depth
     r = max(1, round(depth.shape[1] / 320))
-    grown = cv2.dilate(edge.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool)
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    grown = cv2.dilate(edge.astype(np.uint8), kernel).astype(bool)
     return edge | (grown & (rng.random(depth.shape) < 0.5))
 
 
@@ -264,7 +277,8 @@ def noisy_depth(depth: np.ndarray, cos_inc: np.ndarray, rng: np.random.Generator
 
 
 def noisy_rgb(rgb: np.ndarray, gain: float, rng: np.random.Generator) -> np.ndarray:
-    """Colour (H, W, 3) in [0, 1] times the exposure ``gain``, plus Gaussian noise of std 2.5/255."""
+    """Colour (H, W, 3) in [0, 1] times the exposure ``gain``, plus Gaussian noise of std
+    2.5/255."""
     return np.clip(rgb * gain + rng.standard_normal(rgb.shape) * (2.5 / 255.0), 0.0, 1.0)
 
 
@@ -297,8 +311,9 @@ def _write_lists(root: Path, stamps: list[str], pose_lines: list[str]) -> None:
 
 def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene) -> None:
     (root / "intrinsics.json").write_text(json.dumps(intr, indent=2) + "\n")
-    meta = {"generator": "pipeline.synth", "version": VERSION, "seed": opts.seed, "options": asdict(opts),
-            "depth_scale": DEPTH_SCALE, "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
+    meta = {"generator": "pipeline.synth", "version": VERSION, "seed": opts.seed,
+            "options": asdict(opts), "depth_scale": DEPTH_SCALE,
+            "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
             "objects": [o.name for o in scene.objects]}
     (root / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
     if not o3d.io.write_triangle_mesh(str(root / "mesh.ply"), scene_mesh(scene), write_ascii=False,
@@ -306,13 +321,14 @@ def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene) -> Non
         raise OSError(f"could not write {root / 'mesh.ply'}")
 
 
-def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamps, progress) -> None:
+def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamps,
+                  progress) -> None:
     rays = pixel_rays(intrinsics_for(opts.width, opts.height))
     times = np.arange(opts.frames) / opts.fps
     gains = exposure_gains(opts.seed, times)
     (root / "rgb").mkdir()
     (root / "depth").mkdir()
-    for i, (stamp, pose) in enumerate(zip(stamps, poses)):
+    for i, (stamp, pose) in enumerate(zip(stamps, poses, strict=True)):
         depth, rgb, cos_inc = render(scene, rc, pose, rays)
         if opts.noise:
             rng = np.random.default_rng([opts.seed, 3, i])
@@ -325,7 +341,7 @@ def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamp
 
 
 def generate(out: Path, opts: SynthOptions = SynthOptions(),
-             progress: Callable[[int, int], None] | None = None) -> SynthResult:
+             progress: Callable[[int, int], object] | None = None) -> SynthResult:
     """Write a synthetic sequence to the folder ``out`` (new, or empty) and return where it lies.
 
     The folder is built next to ``out`` under ``<name>.partial`` and renamed into place at the end,
@@ -343,7 +359,7 @@ def generate(out: Path, opts: SynthOptions = SynthOptions(),
         rc = raycaster(scene)
         stamps = timestamps(opts.frames, opts.fps)
         gt = camera_poses(opts.seed, np.arange(opts.frames) / opts.fps, rc)
-        lines = [pose_line(s, p) for s, p in zip(stamps, gt)]
+        lines = [pose_line(s, p) for s, p in zip(stamps, gt, strict=True)]
         poses = [parse_pose_line(line) for line in lines]  # render exactly what the file says
         intr = intrinsics_for(opts.width, opts.height)
         _write_lists(tmp, stamps, lines)

@@ -2,7 +2,8 @@
 
 World frame: metres, z up, floor at z = 0. The room spans x in [-2.5, 2.5], y in [-2, 2] and
 z in [0, 2.7]; its six surfaces face inwards, furniture faces outwards. The camera moves in the
-free middle of the room, so furniture stands along the walls, in the corners and (low) in the centre.
+free middle of the room, so furniture stands along the walls, in the corners and (low) in the
+centre.
 
 Every surface point's colour is a procedural function of the 3D point, the object it belongs to and
 the surface normal (:func:`surface_colour`): a soft checkerboard, stripes or a second noise layer,
@@ -66,7 +67,8 @@ class Scene:
 
 
 def _quad(origin, u, v, step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
-    """Rectangle ``origin + s u + t v`` (s, t in [0, 1]) as a grid of triangles with normal u x v."""
+    """Rectangle ``origin + s u + t v`` (s, t in [0, 1]) as a grid of triangles with normal
+    u x v."""
     origin, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
     nu = max(1, int(np.ceil(np.linalg.norm(u) / step - 1e-9)))
     nv = max(1, int(np.ceil(np.linalg.norm(v) / step - 1e-9)))
@@ -138,7 +140,8 @@ def _unit_dirs(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     (as a 2D checker or stripes) on every axis-aligned plane."""
     while True:
         a, b = (x / np.linalg.norm(x) for x in rng.normal(size=(2, 3)))
-        if np.all(np.abs(a) < 0.85) and np.all(np.abs(b) < 0.85) and np.all(np.abs(np.cross(a, b)) > 0.25):
+        if (np.all(np.abs(a) < 0.85) and np.all(np.abs(b) < 0.85)
+                and np.all(np.abs(np.cross(a, b)) > 0.25)):
             return a, b
 
 
@@ -175,7 +178,8 @@ def fbm(grid: np.ndarray, pts: np.ndarray, freq: float, offset: np.ndarray) -> n
 
 
 def surface_colour(scene: Scene, obj: int, pts: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """RGB in [0, 1], (N, 3), of the (N, 3) world points on object ``obj`` with unit normals (N, 3)."""
+    """RGB in [0, 1], (N, 3), of the (N, 3) world points on object ``obj`` with unit normals
+    (N, 3)."""
     tex = scene.objects[obj].texture
     if tex.kind == "noise":
         pat = fbm(scene.noise_grid, pts, 1.0 / tex.period, tex.noise_offset + 11.0)
@@ -219,7 +223,7 @@ def _room(rng: np.random.Generator) -> list[SceneObject]:
     lo, hi = (-ROOM_HALF_X, -ROOM_HALF_Y, 0.0), (ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT)
     names = ("wall_-x", "wall_+x", "wall_-y", "wall_+y", "floor", "ceiling")
     out = []
-    for name, (v, t) in zip(names, _box_faces(lo, hi, inward=True)):
+    for name, (v, t) in zip(names, _box_faces(lo, hi, inward=True), strict=True):
         if name == "floor":
             wood = _colour(rng, (0.4, 0.6), (0.45, 0.65))
             tex = _texture(rng, "stripes", wood, wood * 0.6, 0.18)  # planks
@@ -259,7 +263,8 @@ def _shelf(rng, wall):
     parts = [_box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
              _box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
              _box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height))]
-    parts += [_box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels]
+    parts += [_box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03))
+              for z in levels]
     out = [_obj(rng, "shelf", _merge(parts))]
     for level, z in enumerate(levels[:-1]):
         x = a0 + 0.05 + rng.uniform(0.0, 0.1)
@@ -290,11 +295,13 @@ def _cabinet(rng, wall):
     length, height = rng.uniform(0.9, 1.2), rng.uniform(0.8, 1.0)
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
     body = _box(*_wall_box(wall, a - length / 2, a + length / 2, 0.0, 0.45, 0.0, height))
-    painting = _box(*_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4, height + 1.0))
+    painting = _box(*_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4,
+                               height + 1.0))
     lamp_xy = _wall_point(wall, a + 0.25 * length, 0.2)
     return [_obj(rng, "cabinet", body), _obj(rng, "painting", painting, kind="stripes"),
             _obj(rng, "jar", _cylinder(lamp_xy, height, 0.09, 0.3)),
-            _obj(rng, "globe", _sphere((*_wall_point(wall, a - 0.25 * length, 0.2), height + 0.12), 0.12))]
+            _obj(rng, "globe", _sphere((*_wall_point(wall, a - 0.25 * length, 0.2),
+                                        height + 0.12), 0.12))]
 
 
 def _corner_items(rng) -> list[SceneObject]:
@@ -309,8 +316,10 @@ def _corner_items(rng) -> list[SceneObject]:
         _obj(rng, "pot", _cylinder(c[1], 0.0, 0.16, 0.4)),
         _obj(rng, "plant", _sphere(c[1] + np.array([0.0, 0.0, 0.7]), 0.3), kind="noise"),
         _obj(rng, "bin", _cylinder(c[2], 0.0, 0.15, 0.38), kind="stripes"),
-        _obj(rng, "crate", _box(c[3] + np.array([-0.25, -0.2, 0.0]), c[3] + np.array([0.25, 0.2, 0.45]))),
-        _obj(rng, "crate", _box(c[3] + np.array([-0.18, -0.15, 0.45]), c[3] + np.array([0.18, 0.15, 0.75]))),
+        _obj(rng, "crate", _box(c[3] + np.array([-0.25, -0.2, 0.0]),
+                                c[3] + np.array([0.25, 0.2, 0.45]))),
+        _obj(rng, "crate", _box(c[3] + np.array([-0.18, -0.15, 0.45]),
+                                c[3] + np.array([0.18, 0.15, 0.75]))),
     ]
 
 
@@ -322,7 +331,8 @@ def _centre_items(rng) -> list[SceneObject]:
     for x in (lo[0] + 0.03, hi[0] - 0.07):
         for y in (lo[1] + 0.03, hi[1] - 0.07):
             parts.append(_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
-    ball_xy = (rng.choice([-1, 1]) * rng.uniform(0.9, 1.2), rng.choice([-1, 1]) * rng.uniform(0.55, 0.7))
+    ball_xy = (rng.choice([-1, 1]) * rng.uniform(0.9, 1.2),
+               rng.choice([-1, 1]) * rng.uniform(0.55, 0.7))
     return [_obj(rng, "coffee_table", _merge(parts)),
             _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15)]
 
@@ -333,7 +343,7 @@ def build_scene(seed: int) -> Scene:
     rng = np.random.default_rng([seed, 0])
     grid = rng.random((NOISE_GRID,) * 3)
     objects = _room(rng)
-    for item, wall in zip((_sofa, _shelf, _table, _cabinet), rng.permutation(4)):
+    for item, wall in zip((_sofa, _shelf, _table, _cabinet), rng.permutation(4), strict=True):
         objects += item(rng, int(wall))
     objects += _corner_items(rng) + _centre_items(rng)
     return Scene(tuple(objects), grid)
@@ -360,7 +370,8 @@ def scene_mesh(scene: Scene) -> o3d.geometry.TriangleMesh:
         colours.append(surface_colour(scene, k, obj.vertices, np.asarray(m.vertex_normals)))
         meshes.append(m)
     verts, tris = _merge([(np.asarray(m.vertices), np.asarray(m.triangles)) for m in meshes])
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tris))
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
+                                     o3d.utility.Vector3iVector(tris))
     normals = np.concatenate([np.asarray(m.vertex_normals) for m in meshes])
     mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(colours))

@@ -18,7 +18,7 @@ def write_tum(path: Path, timestamps, poses: np.ndarray) -> None:
     q[q[:, 3] < 0] *= -1
     with open(path, "w") as f:
         f.write("# timestamp tx ty tz qx qy qz qw (camera-to-world, OpenCV camera frame)\n")
-        for t, T, qi in zip(timestamps, poses, q):
+        for t, T, qi in zip(timestamps, poses, q, strict=True):
             vals = " ".join(f"{v:.9f}" for v in (*T[:3, 3], *qi))
             f.write(f"{float(t):.6f} {vals}\n")
 

@@ -30,7 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Mapping, TypeGuard
 
 from pipeline.code_version import code_version
 from pipeline.errors import StageError, WorkspaceLockedError
@@ -261,7 +261,7 @@ class Workspace:
             os.close(fd)
 
     # -- stage execution ---------------------------------------------------------------------
-    def stage_key(self, stage: str, config: Any, inputs: dict[str, str]) -> str:
+    def stage_key(self, stage: str, config: Any, inputs: Mapping[str, str | None]) -> str:
         """Hash of the stage's resolved config, its inputs' hashes and its code version (the
         sources it runs: :func:`pipeline.code_version.code_version`)."""
         return sha256_json(
@@ -272,7 +272,7 @@ class Workspace:
         self,
         stage: str,
         config: Any,
-        inputs: dict[str, str],
+        inputs: Mapping[str, str | None],
         body: Callable[[Path, str], dict | None],
         force: bool = False,
         log: Callable[[str], None] = print,
@@ -352,9 +352,9 @@ class Workspace:
 
 
 STATUSES = ("running", "done", "failed", "stale")
-_RECORD_TYPES = {"key": (str, "string"), "error": (str, "string"), "ended": (str, "string"),
-                 "outputs": (dict, "object"), "inputs": (dict, "object"),
-                 "wall_s": ((int, float), "number")}
+_RECORD_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "key": (str, "string"), "error": (str, "string"), "ended": (str, "string"),
+    "outputs": (dict, "object"), "inputs": (dict, "object"), "wall_s": ((int, float), "number")}
 
 
 def manifest_problem(data: Any) -> str | None:
@@ -387,7 +387,7 @@ def _check_stage(stage: str) -> None:
         raise ValueError(f"unknown stage {stage!r}")
 
 
-def _is_current(rec: dict | None, key: str, final: Path) -> bool:
+def _is_current(rec: dict | None, key: str, final: Path) -> TypeGuard[dict]:
     if not rec or rec.get("status") != "done" or rec.get("key") != key:
         return False
     return all((final / rel).is_file() for rel in rec.get("outputs", {}))

@@ -4,9 +4,10 @@ Every hyper-parameter lives in a frozen dataclass with a docstring per field. Th
 paper's (SP-SLAM, Hong et al., IEEE TCSVT) unless a field's docstring says otherwise. Recipes
 (YAML) override them; an unknown key is an error, so a typo never silently falls back to a default.
 
-Every field carries its valid values: a ``Literal`` type lists the choices of a string field, and a
-numeric field is ``Annotated`` with its :class:`Range`. ``from_dict`` checks them all while it builds
-the config, so a bad value fails before any work starts, naming the key and the allowed values.
+Every field carries its valid values: a ``Literal`` type lists the choices of a string field,
+and a numeric field is ``Annotated`` with its :class:`Range`. ``from_dict`` checks them all while
+it builds the config, so a bad value fails before any work starts, naming the key and the
+allowed values.
 
 ``from_dict`` builds a :class:`Config` from nested plain data; ``to_dict`` is its inverse, so the
 resolved config can be saved and reloaded exactly.
@@ -290,7 +291,8 @@ class SlamConfig:
 
 @dataclass(frozen=True)
 class IngestConfig:
-    format: Literal["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd", "redwood", "rosbag"] = "auto"
+    format: Literal["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd", "redwood",
+                    "rosbag"] = "auto"
     """Source layout: auto, tum, replica, scannet, 7scenes, neuralrgbd, redwood, rosbag."""
     stride: PosInt = 1
     """Keep every stride-th frame."""
@@ -469,19 +471,28 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             if not rng.allows(value):
                 raise ConfigError(f"{where}: must be {rng.describe()}; got {value!r}")
         return value
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
         return _build(tp, value, where)
-    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if tp is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if tp is bool and isinstance(value, bool):
-        return value
-    if tp is str and isinstance(value, str):
-        return value
-    raise ConfigError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+    return _scalar(value, tp, where)
+
+
+# the Python types a YAML value of a plain field's type may have (bool is never a number)
+_SCALARS: dict[Any, tuple[type, ...]] = {float: (int, float), int: (int,), bool: (bool,),
+                                         str: (str,)}
+
+
+def _scalar(value: Any, tp: Any, where: str) -> Any:
+    """``value`` as a plain field of type ``tp``, ints widened to float; ConfigError otherwise."""
+    if not _is_scalar(value, tp):
+        raise ConfigError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+    return float(value) if tp is float else value
+
+
+def _is_scalar(value: object, tp: Any) -> bool:
+    accepted = _SCALARS.get(tp, ())
+    return isinstance(value, accepted) and (tp is bool or not isinstance(value, bool))
 
 
 def _build(cls: type, data: dict, where: str = "") -> Any:

@@ -20,6 +20,7 @@ import io
 import json
 import math
 from pathlib import Path
+from typing import Any, TypeVar
 
 import torch
 from torch import Tensor, nn
@@ -37,7 +38,10 @@ SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "point_encoder.pt"
 _CHUNK = 1 << 11  # points per encoder pass (x 8 corners): cache-sized activations, 3x faster
 
 
-def seeded_init_(module: nn.Module, seed: int) -> nn.Module:
+M = TypeVar("M", bound=nn.Module)
+
+
+def seeded_init_(module: M, seed: int) -> M:
     """Re-initialise every ``nn.Linear`` in ``module`` like PyTorch's default
     (U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weights and biases), from a CPU generator seeded with
     ``seed``: the same numbers on every device. Returns ``module``."""
@@ -180,7 +184,7 @@ def save_encoder(path: str | Path, encoder: PointEncoder, record: dict,
     and ``record`` plus the file's sha256 and the architecture to :func:`sidecar` (both
     byte-for-byte reproducible for the same weights: serialised in memory, keys sorted). Returns
     the sha256."""
-    arch = {"hidden": encoder.hidden, "embed_dim": encoder.embed_dim}
+    arch: dict[str, Any] = {"hidden": encoder.hidden, "embed_dim": encoder.embed_dim}
     state = {k: v.detach().cpu().clone() for k, v in encoder.state_dict().items()}
     blob = {"state_dict": state, "config": arch}
     if decoder is not None:

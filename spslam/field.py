@@ -24,8 +24,14 @@ from torch import Tensor, nn
 from .config import Config, MappingConfig
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .triplane import Triplane
-from .volume import (CORNER_OFFSETS, SparseVolume, dilate_keys, pack_coords, point_voxels,
-                     unpack_keys)
+from .volume import (
+    CORNER_OFFSETS,
+    SparseVolume,
+    dilate_keys,
+    pack_coords,
+    point_voxels,
+    unpack_keys,
+)
 
 __all__ = ["SceneField", "IntegrateStats", "mlp", "point_features", "POINT_FEATURES",
            "geometry_decoder"]

@@ -274,17 +274,3 @@ def normals_from_depth(points: Tensor, radius: int = 1, valid: Tensor | None = N
     out[i0:i0 + n.shape[0], j0:j0 + n.shape[1]] = torch.where(ok[..., None], n,
                                                              torch.zeros_like(n))
     return out
-    c = points[r:H - r, r:W - r]
-    dx = points[r:H - r, 2 * r:] - points[r:H - r, :W - 2 * r]
-    dy = points[2 * r:, r:W - r] - points[:H - 2 * r, r:W - r]
-    n = torch.linalg.cross(dx, dy, dim=-1)
-    norm = n.norm(dim=-1, keepdim=True)
-    ok = (valid[r:H - r, r:W - r] & valid[r:H - r, 2 * r:] & valid[r:H - r, :W - 2 * r]
-          & valid[2 * r:, r:W - r] & valid[:H - 2 * r, r:W - r] & (norm[..., 0] > 1e-12))
-    n = n / norm.clamp_min(1e-12)
-    centre = torch.zeros(3, dtype=points.dtype, device=points.device) if camera_center is None \
-        else camera_center.to(points)
-    flip = ((centre - c) * n).sum(-1, keepdim=True) < 0
-    n = torch.where(flip, -n, n)
-    out[r:H - r, r:W - r] = torch.where(ok[..., None], n, torch.zeros_like(n))
-    return out

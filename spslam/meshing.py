@@ -54,7 +54,7 @@ def _evaluate(fn: Callable, points: torch.Tensor, chunk: int) -> list[np.ndarray
         for s in range(0, points.shape[0], chunk):
             r = fn(points[s:s + chunk])
             outs.append([t.cpu().numpy() for t in (r if isinstance(r, tuple) else (r,))])
-    return [np.concatenate(parts) for parts in zip(*outs)]
+    return [np.concatenate(parts) for parts in zip(*outs, strict=True)]
 
 
 def _in_voxels(points: torch.Tensor, vox_keys: torch.Tensor, voxel_size: float) -> torch.Tensor:
@@ -271,7 +271,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or c.shape != v.shape:
         raise ValueError(f"expected vertices (V, 3), faces (F, 3), colours (V, 3); got "
                          f"{v.shape}, {f.shape}, {c.shape}")
-    steps = [("duplicate", "meshing_remove_duplicate_vertices", {}, True)]
+    steps: list[tuple[str, str, dict, bool]] = [
+        ("duplicate", "meshing_remove_duplicate_vertices", {}, True)]
     steps.append(("small_component", "meshing_remove_connected_component_by_face_number",
                   {"mincomponentsize": int(min_component_faces or 0)}, bool(min_component_faces)))
     steps.append(("small_diameter", "meshing_remove_connected_component_by_diameter",

@@ -35,7 +35,7 @@ def _array(x, shape: tuple, name: str) -> np.ndarray:
         a = np.array(x, dtype=np.float64)  # always a copy: inputs are never aliased
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be numeric, got {type(x).__name__}") from None
-    if a.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, a.shape)):
+    if a.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, a.shape, strict=True)):
         want = "(" + ", ".join("N" if s == -1 else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
     if not np.all(np.isfinite(a)):
@@ -187,10 +187,10 @@ class ATEResult:
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3), repr=False)  # (3, 3)
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3), repr=False)  # (3,)
     scale: float = 1.0
-    aligned_xyz: np.ndarray = field(default=None, repr=False)  # (K, 3)
-    gt_xyz: np.ndarray = field(default=None, repr=False)  # (K, 3)
-    idx_est: np.ndarray = field(default=None, repr=False)  # (K,)
-    idx_gt: np.ndarray = field(default=None, repr=False)  # (K,)
+    aligned_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)  # (K, 3)
+    gt_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)  # (K, 3)
+    idx_est: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)  # (K,)
+    idx_gt: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)  # (K,)
     protocol: dict = field(default_factory=dict)
 
     def to_dict(self, arrays: bool = True) -> dict:

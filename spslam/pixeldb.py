@@ -33,6 +33,13 @@ def _rand(shape: tuple[int, ...], generator: torch.Generator | None, device) -> 
 class PixelDB:
     """Compact growable store of per-frame pixel samples."""
 
+    # the slot arrays, (re)allocated together by _alloc
+    _uv: Tensor
+    _rgb: Tensor
+    _depth: Tensor
+    _count: Tensor
+    _frame_ids: Tensor
+
     def __init__(self, per_frame: int = 15000, device: torch.device | str = "cpu",
                  min_depth: float = 0.0, max_depth: float = MAX_DEPTH, capacity: int = 16):
         if per_frame <= 0 or capacity <= 0:

@@ -29,8 +29,15 @@ from torch import Tensor
 
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .field import geometry_decoder, point_features
-from .shapes import SDF, crop_intrinsics, kinect_noise, look_at, random_shape, render_depth, \
-    surface_point
+from .shapes import (
+    SDF,
+    crop_intrinsics,
+    kinect_noise,
+    look_at,
+    random_shape,
+    render_depth,
+    surface_point,
+)
 from .volume import CORNER_OFFSETS, pack_coords, point_voxels, trilinear_weights, unpack_keys
 
 __all__ = ["PretrainConfig", "PretrainResult", "View", "make_view", "pretrain"]

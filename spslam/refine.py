@@ -1,9 +1,10 @@
 """Global refinement after the SLAM pass: every frame's pose and the scene field, jointly.
 
 The SLAM loop maps a few hundred frames at a time, so early frames are revisited less and less.
-The refinement runs ``cfg.refine.iters`` joint iterations (:class:`spslam.mapping.JointOptimisation`,
-the mapping step's own code) over *all* frames of the pixel database: each iteration draws
-``refine.pixels / N`` stored pixels of every one of the N frames, so no frame is forgotten. One
+The refinement runs ``cfg.refine.iters`` joint iterations
+(:class:`spslam.mapping.JointOptimisation`, the mapping step's own code) over *all* frames of the
+pixel database: each iteration draws ``refine.pixels / N`` stored pixels of every one of the N
+frames, so no frame is forgotten. One
 Adam optimiser lives through all iterations; its learning rates (``refine.lr_*``) fall linearly to
 ``refine.lr_final`` of their value at the last iteration, a function of the iteration index only.
 Frame 0's pose moves too unless ``refine.anchor_first`` (the map anchors the world frame).

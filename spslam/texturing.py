@@ -75,6 +75,11 @@ def _texel_candidates(xy: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray
     return face, lo[face, 0] + local % w[face], lo[face, 1] + local // w[face]
 
 
+def _edge(q: np.ndarray, r: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Signed area of the triangles (q, r, p), row by row: q, r, p (N, 2) -> (N,)."""
+    return (r[:, 0] - q[:, 0]) * (p[:, 1] - q[:, 1]) - (r[:, 1] - q[:, 1]) * (p[:, 0] - q[:, 0])
+
+
 def rasterise(uv: np.ndarray, faces: np.ndarray, size: int, chunk: int = 1024
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The texels of a ``size`` x ``size`` texture covered by the faces in UV space.
@@ -100,16 +105,13 @@ def rasterise(uv: np.ndarray, faces: np.ndarray, size: int, chunk: int = 1024
         p = np.stack([col, row], axis=-1).astype(np.float64)
         ok = np.abs(area[face]) > 1e-12
         face, col, row, p = face[ok], col[ok], row[ok], p[ok]
-
-        def edge(q, r):  # signed area of (q, r, p), per candidate
-            return ((r[face, 0] - q[face, 0]) * (p[:, 1] - q[face, 1])
-                    - (r[face, 1] - q[face, 1]) * (p[:, 0] - q[face, 0]))
-
-        bary = np.stack([edge(b, c), edge(c, a), edge(a, b)], axis=-1) / area[face, None]
+        qa, qb, qc = a[face], b[face], c[face]
+        bary = np.stack([_edge(qb, qc, p), _edge(qc, qa, p), _edge(qa, qb, p)],
+                        axis=-1) / area[face, None]
         inside = (bary >= -1e-9).all(axis=1)
         parts.append((row[inside] * size + col[inside], face[inside] + s,
                       np.clip(bary[inside], 0.0, None)))
-    texel, face, bary = (np.concatenate(x) for x in zip(*parts))
+    texel, face, bary = (np.concatenate(x) for x in zip(*parts, strict=True))
     texel, first = np.unique(texel, return_index=True)  # faces come in ascending order
     bary = bary[first]
     return texel, face[first], bary / bary.sum(axis=1, keepdims=True)

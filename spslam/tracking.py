@@ -121,7 +121,7 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
                 uv = sampler.sample(tc.pixels, gen)
             z = ray_samples(depth[uv[:, 1], uv[:, 0]], cfg, gen)
 
-            def loss_fn(lo: int, hi: int) -> Tensor:
+            def loss_fn(lo: int, hi: int, uv: Tensor = uv, z: Tensor = z) -> Tensor:
                 return frame_loss(field, uv[lo:hi], torch.cat([trans, quat]), K, rgb, depth, cfg,
                                   None, z=z[lo:hi])
 

@@ -47,10 +47,11 @@ class _PlaneSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features: Tensor, layout: tuple, *grids: Tensor) -> Tensor:
-        out = None
-        for (r0, r1, h, w), grid in zip(layout, grids):
+        out: Tensor | None = None
+        for (r0, r1, h, w), grid in zip(layout, grids, strict=True):
             f = torch.grid_sampler_2d(_plane_view(features, r0, r1, h, w), grid, 0, 0, True)
             out = f if out is None else out + f  # (1, C, N, 1)
+        assert out is not None, "a tri-plane has three planes"
         ctx.save_for_backward(features, *grids)
         ctx.layout = layout
         return out[0, :, :, 0].transpose(0, 1)
@@ -61,8 +62,8 @@ class _PlaneSum(torch.autograd.Function):
         need_feat = ctx.needs_input_grad[0]
         g_out = grad.transpose(0, 1).contiguous()[None, :, :, None]  # (1, C, N, 1)
         g_feat = features.new_empty(features.shape) if need_feat else None
-        g_grids = []
-        for k, ((r0, r1, h, w), grid) in enumerate(zip(ctx.layout, grids)):
+        g_grids: list[Tensor | None] = []
+        for k, ((r0, r1, h, w), grid) in enumerate(zip(ctx.layout, grids, strict=True)):
             need_grid = ctx.needs_input_grad[2 + k]
             if not (need_feat or need_grid):
                 g_grids.append(None)
@@ -70,7 +71,7 @@ class _PlaneSum(torch.autograd.Function):
             plane = _plane_view(features, r0, r1, h, w)
             g_plane, g_grid = torch.ops.aten.grid_sampler_2d_backward(
                 g_out, plane, grid, 0, 0, True, [need_feat, need_grid])
-            if need_feat:
+            if g_feat is not None:
                 g_feat[r0:r1].view(h, w, -1).copy_(g_plane[0].permute(1, 2, 0))
             g_grids.append(g_grid if need_grid else None)
         return (g_feat, None, *g_grids)
@@ -83,6 +84,11 @@ def _plane_view(features: Tensor, r0: int, r1: int, h: int, w: int) -> Tensor:
 
 class Triplane(nn.Module):
     """Three axis-aligned feature planes; see the module docstring for the conventions."""
+
+    # buffers (register_buffer)
+    origin: Tensor
+    size: Tensor
+    rng_state: Tensor
 
     def __init__(self, cell: float = 0.04, feat_dim: int = 32, init_std: float = 0.01,
                  seed: int = 0, device: torch.device | str = "cpu",

@@ -97,6 +97,14 @@ class SparseVolume(nn.Module):
     ``embeddings`` (K, D) parameter, ``weights`` (K,) fusion weights.
     """
 
+    # buffers (register_buffer)
+    keys: Tensor
+    weights: Tensor
+    prior: Tensor
+    banded: Tensor
+    _sorted_keys: Tensor
+    _sorted_rows: Tensor
+
     def __init__(self, voxel_size: float = 0.04, embed_dim: int = 8,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
         super().__init__()

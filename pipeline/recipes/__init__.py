@@ -3,9 +3,10 @@
 The recipes live beside this module (``pipeline/recipes/NAME.yaml``, and the encoder pretraining
 recipe in ``pretrain/``), so an installed package (``pip install .``, a wheel) carries them.
 
-A recipe is a YAML mapping. ``inherit: NAME`` (a recipe name or a path relative to the file) pulls in
-another recipe first; the child's keys override its parent's, deeply. ``--set a.b=c`` overrides come
-last; their values are parsed as YAML scalars. Recipes are read with ``yaml.safe_load`` only.
+A recipe is a YAML mapping. ``inherit: NAME`` (a recipe name or a path relative to the file)
+pulls in another recipe first; the child's keys override its parent's, deeply. ``--set a.b=c``
+overrides come last; their values are parsed as YAML scalars. Recipes are read with
+``yaml.safe_load`` only.
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ def _resolve(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     if parent is None:
         return data
     rel = path.parent / str(parent)
-    parent_path = rel if rel.suffix in (".yaml", ".yml") and rel.exists() else recipe_path(str(parent))
+    is_file = rel.suffix in (".yaml", ".yml") and rel.exists()
+    parent_path = rel if is_file else recipe_path(str(parent))
     return _merge(_resolve(parent_path, seen + (path,)), data)
 
 

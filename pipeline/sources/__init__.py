@@ -27,7 +27,8 @@ READERS = {
     "rosbag": rosbag,
 }
 
-# Most specific layouts first: ScanNet (color/ depth/ intrinsic/) must win over Redwood (color/ depth/).
+# Most specific layouts first: ScanNet (color/ depth/ intrinsic/) must win over Redwood
+# (color/ depth/).
 DETECT_ORDER = ("rosbag", "tum", "replica", "scannet", "neuralrgbd", "7scenes", "redwood")
 
 __all__ = ["FORMATS", "Intrinsics", "SourceFrame", "SourceSequence", "detect_format", "open_source"]
@@ -45,7 +46,9 @@ def detect_format(path: Path) -> str:
     raise InputError(path, f"no known dataset layout found (formats: {', '.join(FORMATS)})")
 
 
-def open_source(path: Path, fmt: str = "auto", max_time_diff: float = 0.02, **opts) -> SourceSequence:
+def open_source(
+    path: Path, fmt: str = "auto", max_time_diff: float = 0.02, **opts
+) -> SourceSequence:
     """Open a recording as a SourceSequence. ``fmt`` is one of ``FORMATS`` or ``"auto"``
     (:func:`detect_format`). ``max_time_diff`` (seconds) is used by the time-stamped formats (tum,
     rosbag); other ``opts`` go to the reader (e.g. ``color_topic`` / ``depth_topic`` for rosbag)."""

@@ -1,9 +1,9 @@
 """What every raw-format reader yields.
 
 A reader turns a dataset folder (or bag) into a :class:`SourceSequence`: the intrinsics, the depth
-scale, the list of source files (for provenance hashes) and a stream of :class:`SourceFrame`. Frames
-carry paths or bytes, not decoded images, so that ingest can keep the source's own bytes (for example
-JPEG) and decode lazily, one frame at a time.
+scale, the list of source files (for provenance hashes) and a stream of :class:`SourceFrame`.
+Frames carry paths or bytes, not decoded images, so that ingest can keep the source's own bytes
+(for example JPEG) and decode lazily, one frame at a time.
 
 Conventions: poses are camera-to-world 4x4 in the OpenCV camera frame (x right, y down, z forward).
 Readers of datasets that store another convention convert at this boundary and say so.

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 import re
+import warnings
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -80,7 +80,9 @@ def parse_floats(tokens: Sequence[str], path: Path, lineno: int) -> list[float]:
     try:
         return [float(t) for t in tokens]
     except ValueError:
-        raise InputError(path, f"line {lineno}: cannot parse numbers from {' '.join(tokens)!r}") from None
+        raise InputError(
+            path, f"line {lineno}: cannot parse numbers from {' '.join(tokens)!r}"
+        ) from None
 
 
 def read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
@@ -89,7 +91,9 @@ def read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
     for lineno, tokens in read_rows(path):
         values += parse_floats(tokens, path, lineno)
     if len(values) != rows * cols:
-        raise InputError(path, f"expected a {rows}x{cols} matrix ({rows * cols} numbers), found {len(values)}")
+        raise InputError(
+            path, f"expected a {rows}x{cols} matrix ({rows * cols} numbers), found {len(values)}"
+        )
     return np.asarray(values, dtype=np.float64).reshape(rows, cols)
 
 
@@ -103,7 +107,9 @@ def as_pose(matrix: np.ndarray, path: Path, where: str = "") -> np.ndarray | Non
         return None
     prefix = f"{where}: " if where else ""
     if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
-        raise InputError(path, f"{prefix}pose bottom row is {matrix[3].tolist()}, expected [0, 0, 0, 1]")
+        raise InputError(
+            path, f"{prefix}pose bottom row is {matrix[3].tolist()}, expected [0, 0, 0, 1]"
+        )
     rot = matrix[:3, :3]
     if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-2) or np.linalg.det(rot) < 0:
         raise InputError(path, f"{prefix}pose rotation is not orthonormal")
@@ -115,7 +121,9 @@ def read_pose_file(path: Path) -> np.ndarray | None:
     return as_pose(read_matrix(path, 4, 4), path)
 
 
-def read_pose_blocks(path: Path, lines_per_pose: int, header: bool = False) -> list[tuple[list[str], np.ndarray | None]]:
+def read_pose_blocks(
+    path: Path, lines_per_pose: int, header: bool = False
+) -> list[tuple[list[str], np.ndarray | None]]:
     """A text file of consecutive 4x4 matrices, each written over ``lines_per_pose`` lines (1: 16
     numbers per line; 4: one matrix row per line), each optionally preceded by a header line.
 
@@ -125,7 +133,9 @@ def read_pose_blocks(path: Path, lines_per_pose: int, header: bool = False) -> l
     block = lines_per_pose + (1 if header else 0)
     if len(rows) % block:
         lineno = rows[-1][0]
-        raise InputError(path, f"line {lineno}: incomplete pose ({len(rows) % block} of {block} lines)")
+        raise InputError(
+            path, f"line {lineno}: incomplete pose ({len(rows) % block} of {block} lines)"
+        )
     out = []
     for start in range(0, len(rows), block):
         head = rows[start][1] if header else []
@@ -133,7 +143,10 @@ def read_pose_blocks(path: Path, lines_per_pose: int, header: bool = False) -> l
         for lineno, tokens in rows[start + (1 if header else 0) : start + block]:
             nums = parse_floats(tokens, path, lineno)
             if len(nums) != 16 // lines_per_pose:
-                raise InputError(path, f"line {lineno}: expected {16 // lines_per_pose} numbers, found {len(nums)}")
+                raise InputError(
+                    path,
+                    f"line {lineno}: expected {16 // lines_per_pose} numbers, found {len(nums)}",
+                )
             values += nums
         first = rows[start][0]
         out.append((head, as_pose(np.asarray(values).reshape(4, 4), path, f"line {first}")))
@@ -153,7 +166,9 @@ def read_optional_pose_files(paths: Sequence[Path], files: list[Path]) -> list[n
     return poses
 
 
-def poses_for(poses: Sequence[np.ndarray | None], ids: Sequence[int], path: Path) -> list[np.ndarray | None]:
+def poses_for(
+    poses: Sequence[np.ndarray | None], ids: Sequence[int], path: Path
+) -> list[np.ndarray | None]:
     """Pick ``poses[id]`` for each frame id; InputError when the file has too few poses."""
     if ids and max(ids) >= len(poses):
         raise InputError(path, f"has {len(poses)} poses but frame {max(ids)} needs one")
@@ -186,12 +201,22 @@ def pair_numbered(colors: dict[int, Path], depths: dict[int, Path]) -> list[int]
     return sorted(depths)
 
 
-def numbered_frames(ids: Sequence[int], colors: dict[int, Path], depths: dict[int, Path],
-                    poses: Sequence[np.ndarray | None] | None = None) -> list[SourceFrame]:
-    """SourceFrames for numbered layouts: ``index`` is the position, ``timestamp`` id / FRAME_RATE."""
+def numbered_frames(
+    ids: Sequence[int],
+    colors: dict[int, Path],
+    depths: dict[int, Path],
+    poses: Sequence[np.ndarray | None] | None = None,
+) -> list[SourceFrame]:
+    """SourceFrames for numbered layouts: ``index`` is the position, ``timestamp`` is
+    id / FRAME_RATE."""
     return [
-        SourceFrame(index=k, timestamp=ident / FRAME_RATE, color_path=colors[ident], depth_path=depths[ident],
-                    pose=None if poses is None else poses[k])
+        SourceFrame(
+            index=k,
+            timestamp=ident / FRAME_RATE,
+            color_path=colors[ident],
+            depth_path=depths[ident],
+            pose=None if poses is None else poses[k],
+        )
         for k, ident in enumerate(ids)
     ]
 
@@ -199,7 +224,9 @@ def numbered_frames(ids: Sequence[int], colors: dict[int, Path], depths: dict[in
 # --------------------------------------------------------------------------- timestamps
 
 
-def associate(first: Sequence[float], second: Sequence[float], max_diff: float) -> list[tuple[int, int]]:
+def associate(
+    first: Sequence[float], second: Sequence[float], max_diff: float
+) -> list[tuple[int, int]]:
     """One-to-one association of two timestamp lists, greedy by smallest difference (as TUM's
     ``associate.py``): pairs ``(i, j)`` with ``|first[i] - second[j]| <= max_diff``, sorted by i."""
     a = np.asarray(first, dtype=np.float64)
@@ -208,7 +235,11 @@ def associate(first: Sequence[float], second: Sequence[float], max_diff: float) 
     b_sorted = b[order]
     lo = np.searchsorted(b_sorted, a - max_diff, side="left")
     hi = np.searchsorted(b_sorted, a + max_diff, side="right")
-    candidates = [(abs(a[i] - b_sorted[k]), i, int(order[k])) for i in range(len(a)) for k in range(lo[i], hi[i])]
+    candidates = [
+        (abs(a[i] - b_sorted[k]), i, int(order[k]))
+        for i in range(len(a))
+        for k in range(lo[i], hi[i])
+    ]
     candidates.sort()
     used_a: set[int] = set()
     used_b: set[int] = set()
@@ -222,7 +253,8 @@ def associate(first: Sequence[float], second: Sequence[float], max_diff: float) 
 
 
 def nearest_index(times: np.ndarray, t: float, max_diff: float) -> int | None:
-    """Index of the value of sorted ``times`` nearest to ``t``, or None if none is within max_diff."""
+    """Index of the value of sorted ``times`` nearest to ``t``, or None if none is within
+    max_diff."""
     if len(times) == 0:
         return None
     k = int(np.searchsorted(times, t))
@@ -243,9 +275,13 @@ def make_intrinsics(path: Path, fx, fy, cx, cy, width, height) -> Intrinsics:
     if not all(math.isfinite(v) for v in vals + [w, h]):
         raise InputError(path, "malformed intrinsics: non-finite value")
     if vals[0] <= 0 or vals[1] <= 0:
-        raise InputError(path, f"malformed intrinsics: non-positive focal length fx={vals[0]} fy={vals[1]}")
+        raise InputError(
+            path, f"malformed intrinsics: non-positive focal length fx={vals[0]} fy={vals[1]}"
+        )
     if w <= 0 or h <= 0 or w != int(w) or h != int(h):
-        raise InputError(path, f"malformed intrinsics: image size {width}x{height} is not positive integers")
+        raise InputError(
+            path, f"malformed intrinsics: image size {width}x{height} is not positive integers"
+        )
     return Intrinsics(vals[0], vals[1], vals[2], vals[3], int(w), int(h))
 
 
@@ -253,7 +289,9 @@ def intrinsics_from_k(path: Path, k: np.ndarray, width: int, height: int) -> Int
     """Intrinsics from a 3x3 (or larger, top-left used) camera matrix; InputError when skewed."""
     k = np.asarray(k, dtype=np.float64)[:3, :3]
     if k[0, 1] != 0 or k[1, 0] != 0 or k[2, 0] != 0 or k[2, 1] != 0:
-        raise InputError(path, "malformed intrinsics: camera matrix is not of the form [fx 0 cx; 0 fy cy; 0 0 1]")
+        raise InputError(
+            path, "malformed intrinsics: camera matrix is not of the form [fx 0 cx; 0 fy cy; 0 0 1]"
+        )
     return make_intrinsics(path, k[0, 0], k[1, 1], k[0, 2], k[1, 2], width, height)
 
 
@@ -274,8 +312,15 @@ def first_existing(candidates: Iterable[Path]) -> Path | None:
 # --------------------------------------------------------------------------- sequence
 
 
-def build_sequence(fmt: str, root: Path, intrinsics: Intrinsics, depth_scale: float, frames: list[SourceFrame],
-                   files: list[Path], **fields) -> SourceSequence:
+def build_sequence(
+    fmt: str,
+    root: Path,
+    intrinsics: Intrinsics,
+    depth_scale: float,
+    frames: list[SourceFrame],
+    files: list[Path],
+    **fields,
+) -> SourceSequence:
     """A SourceSequence over an in-memory list of frames (paths, not images). Every frame's files
     are added to ``files``. InputError when the sequence is empty."""
     if not frames:
@@ -283,8 +328,16 @@ def build_sequence(fmt: str, root: Path, intrinsics: Intrinsics, depth_scale: fl
     all_files = list(files)
     for f in frames:
         all_files += [p for p in (f.color_path, f.depth_path) if p is not None]
-    return SourceSequence(format=fmt, root=root, intrinsics=intrinsics, depth_scale=float(depth_scale),
-                          frames=lambda: iter(frames), num_frames=len(frames), files=all_files, **fields)
+    return SourceSequence(
+        format=fmt,
+        root=root,
+        intrinsics=intrinsics,
+        depth_scale=float(depth_scale),
+        frames=lambda: iter(frames),
+        num_frames=len(frames),
+        files=all_files,
+        **fields,
+    )
 
 
 def unit_quaternions(q: np.ndarray, path: Path, linenos: Sequence[int]) -> np.ndarray:
@@ -295,6 +348,9 @@ def unit_quaternions(q: np.ndarray, path: Path, linenos: Sequence[int]) -> np.nd
         raise InputError(path, f"line {linenos[int(np.argmax(norms < 1e-6))]}: zero quaternion")
     off = np.abs(norms - 1.0) > 1e-3
     if off.any():
-        warnings.warn(f"{path}: {int(off.sum())} quaternion(s) not of unit length (first on line "
-                      f"{linenos[int(np.argmax(off))]}); normalised", stacklevel=2)
+        warnings.warn(
+            f"{path}: {int(off.sum())} quaternion(s) not of unit length (first on line "
+            f"{linenos[int(np.argmax(off))]}); normalised",
+            stacklevel=2,
+        )
     return q / norms[:, None]

@@ -72,7 +72,8 @@ def _to_rgb8(img: np.ndarray, path: Path | str, bgr: bool) -> np.ndarray:
 
 
 def read_color(frame: SourceFrame, seq: SourceSequence) -> tuple[np.ndarray, bytes | None]:
-    """The frame's colour image as (HxWx3 uint8 RGB, original file bytes if the file is JPEG else None).
+    """The frame's colour image as (HxWx3 uint8 RGB, original file bytes if the file is JPEG
+    else None).
 
     H x W equals the depth size (``seq.intrinsics``); see the module docstring for resizing.
     """
@@ -89,7 +90,10 @@ def read_color(frame: SourceFrame, seq: SourceSequence) -> tuple[np.ndarray, byt
     width, height = seq.intrinsics.width, seq.intrinsics.height
     if rgb.shape[:2] != (height, width):
         if not seq.color_resize:
-            raise InputError(where, f"colour size {_size_text(rgb.shape)} differs from depth size {width}x{height}")
+            raise InputError(
+                where,
+                f"colour size {_size_text(rgb.shape)} differs from depth size {width}x{height}",
+            )
         rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
         data = None
     return rgb, data
@@ -113,5 +117,8 @@ def read_depth(frame: SourceFrame, seq: SourceSequence) -> np.ndarray:
         raise InputError(where, f"depth must be 16-bit unsigned, found {depth.dtype}")
     width, height = seq.intrinsics.width, seq.intrinsics.height
     if depth.shape != (height, width):
-        raise InputError(where, f"depth size {_size_text(depth.shape)} differs from the intrinsics' {width}x{height}")
+        raise InputError(
+            where,
+            f"depth size {_size_text(depth.shape)} differs from the intrinsics' {width}x{height}",
+        )
     return depth

@@ -54,8 +54,15 @@ def read_intrinsics(folder: Path) -> tuple[Intrinsics, Path | None]:
         return DEFAULT_INTRINSICS, None
     data = common.read_json(path)
     matrix = data.get("intrinsic_matrix")
-    if not isinstance(matrix, list) or len(matrix) != 9 or "width" not in data or "height" not in data:
-        raise InputError(path, "malformed intrinsics: expected width, height and 9-number intrinsic_matrix")
+    if (
+        not isinstance(matrix, list)
+        or len(matrix) != 9
+        or "width" not in data
+        or "height" not in data
+    ):
+        raise InputError(
+            path, "malformed intrinsics: expected width, height and 9-number intrinsic_matrix"
+        )
     try:
         k = np.asarray(matrix, dtype=np.float64).reshape(3, 3).T  # stored column-major
     except (TypeError, ValueError):
@@ -70,20 +77,26 @@ def read_trajectory(path: Path, count: int) -> list[np.ndarray | None]:
         try:
             position = int(head[0])
         except (ValueError, IndexError):
-            raise InputError(path, f"malformed header line {' '.join(head)!r}: expected 'i j n'") from None
+            raise InputError(
+                path, f"malformed header line {' '.join(head)!r}: expected 'i j n'"
+            ) from None
         if not 0 <= position < count:
-            raise InputError(path, f"pose for frame {position}, but the sequence has {count} frames")
+            raise InputError(
+                path, f"pose for frame {position}, but the sequence has {count} frames"
+            )
         poses[position] = pose
     return poses
 
 
-def open(path: Path) -> SourceSequence:  # noqa: A001 - reader interface
+def open(path: Path) -> SourceSequence:  # every reader module has open()
     """Open a Redwood / Open3D RGB-D folder (see the module docstring)."""
     root = common.require_dir(Path(path), "Redwood folder")
     folder = data_folder(root)
     if folder is None:
         raise InputError(root, "missing color/ (or image/) and depth/ folders")
-    colors = common.numbered_files(_color_dir(folder), IMAGE_PATTERN)
+    color_dir = _color_dir(folder)
+    assert color_dir is not None, "data_folder found it"
+    colors = common.numbered_files(color_dir, IMAGE_PATTERN)
     depths = common.numbered_files(folder / "depth", IMAGE_PATTERN)
     ids = common.pair_numbered(colors, depths)
     intr, intr_file = read_intrinsics(folder)

@@ -38,7 +38,9 @@ def read_intrinsics(root: Path) -> tuple[Intrinsics, float, Path | None]:
     cam = common.read_json(path).get("camera")
     keys = ("fx", "fy", "cx", "cy", "w", "h")
     if not isinstance(cam, dict) or any(k not in cam for k in keys):
-        raise InputError(path, "malformed intrinsics: expected {\"camera\": {\"w\", \"h\", \"fx\", \"fy\", \"cx\", \"cy\"}}")
+        raise InputError(
+            path, 'malformed intrinsics: expected {"camera": {"w", "h", "fx", "fy", "cx", "cy"}}'
+        )
     intr = common.make_intrinsics(path, *(cam[k] for k in keys))
     scale = cam.get("scale", DEPTH_SCALE)
     if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
@@ -46,7 +48,7 @@ def read_intrinsics(root: Path) -> tuple[Intrinsics, float, Path | None]:
     return intr, float(scale), path
 
 
-def open(path: Path) -> SourceSequence:  # noqa: A001 - reader interface
+def open(path: Path) -> SourceSequence:  # every reader module has open()
     """Open a NICE-SLAM Replica scene folder (see the module docstring)."""
     root = common.require_dir(Path(path), "Replica folder")
     results = common.require_dir(root / "results", "results folder")

@@ -24,19 +24,29 @@ def looks_like(path: Path) -> bool:
     return all((path / sub).is_dir() for sub in ("color", "depth", "intrinsic"))
 
 
-def open(path: Path) -> SourceSequence:  # noqa: A001 - reader interface
+def open(path: Path) -> SourceSequence:  # every reader module has open()
     """Open a ScanNet exported-frames folder (see the module docstring)."""
     root = common.require_dir(Path(path), "ScanNet folder")
-    colors = common.numbered_files(common.require_dir(root / "color", "color folder"), r"(\d+)\.jpg")
-    depths = common.numbered_files(common.require_dir(root / "depth", "depth folder"), r"(\d+)\.png")
+    colors = common.numbered_files(
+        common.require_dir(root / "color", "color folder"), r"(\d+)\.jpg"
+    )
+    depths = common.numbered_files(
+        common.require_dir(root / "depth", "depth folder"), r"(\d+)\.png"
+    )
     ids = common.pair_numbered(colors, depths)
     k_path = root / "intrinsic" / "intrinsic_depth.txt"
     k = common.read_matrix(k_path, 4, 4)
     width, height = common.image_size(depths[ids[0]]) if ids else (1, 1)
     intr = common.intrinsics_from_k(k_path, k, width, height)
     files = [k_path]
-    poses = common.read_optional_pose_files([root / "pose" / f"{ident}.txt" for ident in ids], files)
+    poses = common.read_optional_pose_files(
+        [root / "pose" / f"{ident}.txt" for ident in ids], files
+    )
     frames = common.numbered_frames(ids, colors, depths, poses)
-    extra = {"pose_convention": "pose/N.txt camera-to-world, OpenCV frame, used as stored; -inf/nan -> none"}
-    return common.build_sequence("scannet", root, intr, DEPTH_SCALE, frames, files,
-                                 color_resize=True, extra=extra)
+    extra = {
+        "pose_convention": "pose/N.txt camera-to-world, OpenCV frame, used as stored; "
+        "-inf/nan -> none"
+    }
+    return common.build_sequence(
+        "scannet", root, intr, DEPTH_SCALE, frames, files, color_resize=True, extra=extra
+    )

@@ -37,7 +37,7 @@ def read_intrinsics(root: Path, width: int, height: int) -> tuple[Intrinsics, Pa
     return common.intrinsics_from_k(k_path, common.read_matrix(k_path, 3, 3), width, height), k_path
 
 
-def open(path: Path) -> SourceSequence:  # noqa: A001 - reader interface
+def open(path: Path) -> SourceSequence:  # every reader module has open()
     """Open a 7-Scenes-layout folder (see the module docstring)."""
     root = common.require_dir(Path(path), "7-Scenes folder")
     colors = common.numbered_files(root, r"frame-(\d+)\.color\.png")
@@ -46,10 +46,15 @@ def open(path: Path) -> SourceSequence:  # noqa: A001 - reader interface
     width, height = common.image_size(depths[ids[0]]) if ids else (640, 480)
     intr, k_path = read_intrinsics(root, width, height)
     files = [k_path] if k_path else []
-    pose_paths = [depths[i].with_name(depths[i].name.replace(".depth.png", ".pose.txt")) for i in ids]
+    pose_paths = [
+        depths[i].with_name(depths[i].name.replace(".depth.png", ".pose.txt")) for i in ids
+    ]
     poses = common.read_optional_pose_files(pose_paths, files)
     frames = common.numbered_frames(ids, colors, depths, poses)
-    extra = {"pose_convention": "frame-*.pose.txt camera-to-world, OpenCV frame, used as stored",
-             "timestamps": "frame id / 30 s"}
-    return common.build_sequence("7scenes", root, intr, DEPTH_SCALE, frames, files,
-                                 depth_invalid=(0, 65535), extra=extra)
+    extra = {
+        "pose_convention": "frame-*.pose.txt camera-to-world, OpenCV frame, used as stored",
+        "timestamps": "frame id / 30 s",
+    }
+    return common.build_sequence(
+        "7scenes", root, intr, DEPTH_SCALE, frames, files, depth_invalid=(0, 65535), extra=extra
+    )

@@ -41,15 +41,19 @@ def looks_like(path: Path) -> bool:
 
 
 def read_list(path: Path) -> tuple[list[float], list[Path]]:
-    """A ``timestamp relative/path`` list -> (timestamps, absolute paths). Listed files must exist."""
+    """A ``timestamp relative/path`` list -> (timestamps, absolute paths). Listed files must
+    exist."""
     times, paths, seen = [], [], set()
     for lineno, tokens in common.read_rows(path):
         if len(tokens) < 2:
             raise InputError(path, f"line {lineno}: expected 'timestamp path'")
         times.append(common.parse_floats(tokens[:1], path, lineno)[0])
         if times[-1] in seen:
-            warnings.warn(f"{path}: line {lineno}: timestamp {tokens[0]} appears twice; the "
-                          "association keeps one frame of the two", stacklevel=2)
+            warnings.warn(
+                f"{path}: line {lineno}: timestamp {tokens[0]} appears twice; the "
+                "association keeps one frame of the two",
+                stacklevel=2,
+            )
         seen.add(times[-1])
         file = path.parent / tokens[1]
         if not file.is_file():
@@ -64,7 +68,9 @@ def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     for lineno, tokens in common.read_rows(path):
         values = common.parse_floats(tokens, path, lineno)
         if len(values) != 8 or not np.all(np.isfinite(values)):
-            raise InputError(path, f"line {lineno}: expected 8 finite numbers 't tx ty tz qx qy qz qw'")
+            raise InputError(
+                path, f"line {lineno}: expected 8 finite numbers 't tx ty tz qx qy qz qw'"
+            )
         rows.append(values)
         linenos.append(lineno)
     data = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
@@ -85,18 +91,27 @@ def read_intrinsics(root: Path) -> tuple[Intrinsics, float, Path | None]:
         missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in data]
         if missing:
             raise InputError(path, f"malformed intrinsics: missing {', '.join(missing)}")
-        intr = common.make_intrinsics(path, *(data[k] for k in ("fx", "fy", "cx", "cy", "width", "height")))
+        intr = common.make_intrinsics(
+            path, *(data[k] for k in ("fx", "fy", "cx", "cy", "width", "height"))
+        )
         scale = data.get("depth_scale", DEPTH_SCALE)
         if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not scale > 0:
-            raise InputError(path, f"malformed intrinsics: depth_scale {scale!r} is not a positive number")
+            raise InputError(
+                path, f"malformed intrinsics: depth_scale {scale!r} is not a positive number"
+            )
         return intr, float(scale), path
     for name, (fx, fy, cx, cy) in FREIBURG.items():
         if name in root.resolve().name:
             return Intrinsics(fx, fy, cx, cy, 640, 480), DEPTH_SCALE, None
-    raise InputError(root, "missing intrinsics: no intrinsics.json and the folder name names no freiburg1/2/3 camera")
+    raise InputError(
+        root,
+        "missing intrinsics: no intrinsics.json and the folder name names no freiburg1/2/3 camera",
+    )
 
 
-def open(path: Path, max_time_diff: float = 0.02) -> SourceSequence:  # noqa: A001 - reader interface
+def open(
+    path: Path, max_time_diff: float = 0.02
+) -> SourceSequence:  # every reader module has open()
     """Open a TUM RGB-D folder (see the module docstring)."""
     root = common.require_dir(Path(path), "TUM folder")
     intr, scale, intr_file = read_intrinsics(root)
@@ -107,7 +122,9 @@ def open(path: Path, max_time_diff: float = 0.02) -> SourceSequence:  # noqa: A0
         raise InputError(rgb_list if not rgb_t else depth_list, "empty sequence: lists no images")
     pairs = common.associate(depth_t, rgb_t, max_time_diff)
     if not pairs:
-        raise InputError(depth_list, f"no depth timestamp within {max_time_diff} s of any rgb timestamp")
+        raise InputError(
+            depth_list, f"no depth timestamp within {max_time_diff} s of any rgb timestamp"
+        )
     pairs.sort(key=lambda p: rgb_t[p[1]])
     files = [rgb_list, depth_list] + ([intr_file] if intr_file else [])
     gt_path = root / "groundtruth.txt"
@@ -118,11 +135,21 @@ def open(path: Path, max_time_diff: float = 0.02) -> SourceSequence:  # noqa: A0
     frames = []
     for k, (d, r) in enumerate(pairs):
         g = common.nearest_index(gt_t, rgb_t[r], max_time_diff)
-        frames.append(SourceFrame(index=k, timestamp=rgb_t[r], color_path=rgb_p[r], depth_path=depth_p[d],
-                                  pose=None if g is None else gt_poses[g].copy()))
-    extra = {"pose_convention": "TUM ground truth, camera-to-world OpenCV frame, used as stored",
-             "timestamps": "rgb timestamps; depth associated within %g s" % max_time_diff}
+        frames.append(
+            SourceFrame(
+                index=k,
+                timestamp=rgb_t[r],
+                color_path=rgb_p[r],
+                depth_path=depth_p[d],
+                pose=None if g is None else gt_poses[g].copy(),
+            )
+        )
+    extra = {
+        "pose_convention": "TUM ground truth, camera-to-world OpenCV frame, used as stored",
+        "timestamps": "rgb timestamps; depth associated within %g s" % max_time_diff,
+    }
     mesh = root / "mesh.ply"  # the ground-truth mesh of `spslam-pipeline synth`'s layout
     gt_mesh = mesh if (root / "synth.json").is_file() and mesh.is_file() else None
-    return common.build_sequence("tum", root, intr, scale, frames, files, extra=extra,
-                                 gt_mesh=gt_mesh)
+    return common.build_sequence(
+        "tum", root, intr, scale, frames, files, extra=extra, gt_mesh=gt_mesh
+    )

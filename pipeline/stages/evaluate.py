@@ -7,8 +7,9 @@ and returns plain data):
   else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to what
   the scan carries (its poses; the mesh its source names, e.g. ``synth``'s ``mesh.ply``). The
   ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
-  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and ``frames.csv``; rendering metrics
-  from the slam model on held-out frames. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
+  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and
+  ``frames.csv``; rendering metrics from the slam model on held-out frames. Outputs go to
+  ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 
@@ -253,6 +254,14 @@ def _done_artifact(ws: Workspace, stage: str, name: str) -> tuple[Path, str] | N
     return ws.artifact(stage, name), rec["outputs"][ARTIFACTS[stage][name]]
 
 
+def _upstream(ws: Workspace, stage: str, name: str) -> tuple[Path, str]:
+    """``(path, sha256)`` of an artifact of a stage that must be done (StageError otherwise)."""
+    ws.require_done(stage)
+    got = _done_artifact(ws, stage, name)
+    assert got is not None, f"{stage} has no artifact {name}"
+    return got
+
+
 def _scan_ground_truth(reader: ScanReader, every: int) -> tuple[list, list, list]:
     """One pass over the scan: (stamps, ground-truth poses or None, held-out frames)."""
     stamps, poses, held = [], [], []
@@ -303,7 +312,7 @@ def _rendering(held: list, traj: Path, field, cfg: Config, info) -> dict | None:
     t_est, p_est = read_trajectory(traj)
     ie, ig = associate(t_est, [f.timestamp for f in held], max_diff=1e-3)
     per_frame = []
-    for e, g in zip(ie, ig):
+    for e, g in zip(ie, ig, strict=True):
         f = held[g]
         m = render_frame_metrics(field, f.rgb, f.depth, info.K, p_est[e], cfg,
                                  stride=cfg.eval.render_stride)
@@ -362,11 +371,11 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
     """Evaluate the workspace's results; outputs in ``WS/eval/``. Returns the metrics."""
     ws.require_done("slam")
     src = "refine" if _done_artifact(ws, "refine", "trajectory") else "slam"
-    est = _done_artifact(ws, src, "trajectory")
-    model = _done_artifact(ws, src, "model") or _done_artifact(ws, "slam", "model")
-    stats = _done_artifact(ws, "slam", "stats")
+    est = _upstream(ws, src, "trajectory")
+    model = _done_artifact(ws, src, "model") or _upstream(ws, "slam", "model")
+    stats = _upstream(ws, "slam", "stats")
     mesh = _done_artifact(ws, "mesh", "mesh")
-    scan = _done_artifact(ws, "ingest", "scan")
+    scan = _upstream(ws, "ingest", "scan")
     user, gt_mesh_from = _ground_truth_files(scan[0], mesh is not None, gt_traj, gt_mesh, log)
     inputs = {"trajectory": est[1], "model": model[1], "stats": stats[1], "scan": scan[1],
               "mesh": mesh[1] if mesh else None,

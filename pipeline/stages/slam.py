@@ -81,7 +81,8 @@ def _resume(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
     return slam, start, timestamps
 
 
-def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable) -> tuple[SpSlam, list]:
+def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
+              ) -> tuple[SpSlam, list]:
     slam, start, timestamps = _resume(reader, cfg, ckpt_dir, log)
     every = max(cfg.slam.checkpoint_every, 1)
     with progress_bar(len(reader), "slam", "frame") as bar:
@@ -127,10 +128,10 @@ def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
     with open(tmp / names["stats"], "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]) + ["timestamp"])
         w.writeheader()
-        for r, t in zip(rows, timestamps):
+        for r, t in zip(rows, timestamps, strict=True):
             w.writerow({**r, "timestamp": f"{t:.6f}"})
     with ScanWriter(tmp / names["poses_mcap"]) as mc:
-        for i, (t, T) in enumerate(zip(timestamps, poses)):
+        for i, (t, T) in enumerate(zip(timestamps, poses, strict=True)):
             mc.write_pose("/slam/pose", i, t, T, child="camera_est")
     return _summary(slam)
 

@@ -36,8 +36,16 @@ from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config
 from spslam.meshing import clean_mesh
-from spslam.texturing import (PhotometricBaker, bake_field, dilate, face_normals, rasterise,
-                              surface_points, top_down_view, unwrap)
+from spslam.texturing import (
+    PhotometricBaker,
+    bake_field,
+    dilate,
+    face_normals,
+    rasterise,
+    surface_points,
+    top_down_view,
+    unwrap,
+)
 
 FIELD_SECTIONS = ("device", "volume", "triplane", "decoder")
 _MATERIAL = "texture"
@@ -113,7 +121,9 @@ def _export(tmp: Path, v: np.ndarray, f: np.ndarray, uv: np.ndarray, image: np.n
     png.save(tmp / names["texture"], compress_level=3)
     visual = trimesh.visual.TextureVisuals(uv=uv, image=png)
     mesh = trimesh.Trimesh(vertices=v, faces=f, visual=visual, process=False)
-    (tmp / names["glb"]).write_bytes(mesh.export(file_type="glb"))
+    glb = mesh.export(file_type="glb")
+    assert isinstance(glb, bytes), "trimesh exports GLB as bytes"
+    (tmp / names["glb"]).write_bytes(glb)
     _write_obj(tmp / names["obj"], names["mtl"], v, f, uv)
     (tmp / names["mtl"]).write_text(f"newmtl {_MATERIAL}\nKa 1.0 1.0 1.0\nKd 1.0 1.0 1.0\n"
                                     f"Ks 0.0 0.0 0.0\nmap_Kd {names['texture']}\n")

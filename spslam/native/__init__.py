@@ -91,18 +91,18 @@ def _load():
 
 
 def _declare(lib):
-    P, I, D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+    P, N, D = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double  # pointer, int64, double
     sig = {
-        "voxel_find": [P, I, I, D, P, P, I, P, P],
+        "voxel_find": [P, N, N, D, P, P, N, P, P],
         # table, d, aux0, aux1, scale, points, lo, hi, out
-        "trilerp_fwd": [P, I, P, P, D, P, I, I, P],
-        "triplane_fwd": [P, I, P, P, D, P, I, I, P],
+        "trilerp_fwd": [P, N, P, P, D, P, N, N, P],
+        "triplane_fwd": [P, N, P, P, D, P, N, N, P],
         # table, d, aux0, aux1, scale, points, lo, hi, grad, g_points
-        "trilerp_bwd_pts": [P, I, P, P, D, P, I, I, P, P],
-        "triplane_bwd_pts": [P, I, P, P, D, P, I, I, P, P],
+        "trilerp_bwd_pts": [P, N, P, P, D, P, N, N, P, P],
+        "triplane_bwd_pts": [P, N, P, P, D, P, N, N, P, P],
         # d, aux0, aux1, scale, points, n, grad, k0, k1, g_table
-        "trilerp_bwd_table": [I, P, P, D, P, I, P, I, I, P],
-        "triplane_bwd_table": [I, P, P, D, P, I, P, I, I, P],
+        "trilerp_bwd_table": [N, P, P, D, P, N, P, N, N, P],
+        "triplane_bwd_table": [N, P, P, D, P, N, P, N, N, P],
     }
     for name, args in sig.items():
         for s in ("f", "d"):

@@ -201,8 +201,9 @@ def _zero_depth(scene: Path, frames=None) -> Path:
 
     for i, p in enumerate(sorted((scene / "depth").glob("*.png"))):
         if frames is None or i in frames:
-            cv2.imwrite(str(p), np.zeros(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape,
-                                         np.uint16))
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            assert img is not None, p
+            cv2.imwrite(str(p), np.zeros(img.shape, np.uint16))
     return scene
 
 
@@ -319,8 +320,8 @@ CASES = [_set(cmd, item) for cmd, items in BAD_SETS.items() for item in items] +
     Case("mesh-scan-random", lambda b: [_flip_scan(b, "random"), "mesh", b.ws][1:],
          lambda b: ("slam",)),
     # --- the manifest
-    *[Case(f"{cmd}-manifest-{name}", (lambda cmd, fix: lambda b: [
-        fix(b), *([cmd, b.ws] if cmd != "archive" else [cmd, b.ws, b.root / "o.tar.zst"])][1:]
+    *[Case(f"{cmd}-manifest-{name}", (lambda c, f: lambda b: [
+        f(b), *([c, b.ws] if c != "archive" else [c, b.ws, b.root / "o.tar.zst"])][1:]
     )(cmd, fix), lambda b: ("manifest.json", "damaged manifest"))
       for cmd in ("status", "slam", "archive")
       for name, fix in [
@@ -365,8 +366,8 @@ CASES = [_set(cmd, item) for cmd, items in BAD_SETS.items() for item in items] +
     Case("archive-not-ingested", lambda b: [b.set_manifest({"stages": {}}), "archive", b.ws,
                                             b.root / "o.tar.zst"][1:],
          lambda b: ("stage 'ingest' is not done",)),
-    *[Case(f"verify-{how}", (lambda how: lambda b: ["verify", _bad_archive(b, how)])(how),
-           (lambda word: lambda b: ("bad.tar.zst", word))(word))
+    *[Case(f"verify-{how}", (lambda h: lambda b: ["verify", _bad_archive(b, h)])(how),
+           (lambda w: lambda b: ("bad.tar.zst", w))(word))
       for how, word in [("flip", ""), ("half", "archive"), ("random", "archive"),
                         ("/etc/passwd", "absolute"), ("../up.txt", ".."),
                         ("a//b.txt", "empty segment"), ("./a.txt", "normalised"),
@@ -399,6 +400,7 @@ def _assert_manifest(box: Box, before: bytes | None, failed: str | None) -> None
     if after == before:
         return
     assert failed is not None, "the manifest changed"
+    assert after is not None, "the manifest is gone"
     rec = json.loads(after)["stages"][failed]
     assert rec["status"] == "failed", rec
 

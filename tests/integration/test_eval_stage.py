@@ -45,9 +45,7 @@ def _box(shift=0.0):
 
 
 def test_external_mode_writes_every_file(tmp_path):
-    from pipeline.stages.evaluate import run_external
-
-    from pipeline.stages.evaluate import evaluate
+    from pipeline.stages.evaluate import evaluate, run_external
 
     a = evaluate(EST, GT)["ate"]  # the estimate's world -> ground-truth world
     R, t = np.array(a["rotation"]), np.array(a["translation"])

@@ -40,8 +40,9 @@ def test_ingest_round_trip_and_skip(tmp_path, capsys):
     frames = list(reader)
     assert len(frames) == len(reader) == 4
     rgb_rows, depth_rows = _tum_list(scene, "rgb.txt"), _tum_list(scene, "depth.txt")
-    for f, (_, rp), (_, dp) in zip(frames, rgb_rows, depth_rows):
-        np.testing.assert_array_equal(f.depth_raw, cv2.imread(str(scene / dp), cv2.IMREAD_UNCHANGED))
+    for f, (_, rp), (_, dp) in zip(frames, rgb_rows, depth_rows, strict=True):
+        np.testing.assert_array_equal(f.depth_raw,
+                                      cv2.imread(str(scene / dp), cv2.IMREAD_UNCHANGED))
         np.testing.assert_array_equal(f.rgb, cv2.imread(str(scene / rp))[..., ::-1])
         assert f.pose_gt is not None
     meta = reader.info.raw
@@ -176,7 +177,8 @@ def test_locked_workspace_is_refused(tmp_path, capsys):
     holder = subprocess.Popen(
         [sys.executable, "-c",
          "import sys,time; from pipeline.workspace import Workspace\n"
-         "with Workspace(sys.argv[1]).lock():\n print('locked', flush=True); time.sleep(30)", str(ws)],
+         "with Workspace(sys.argv[1]).lock():\n print('locked', flush=True); time.sleep(30)",
+         str(ws)],
         stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "locked"

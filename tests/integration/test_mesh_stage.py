@@ -23,7 +23,9 @@ def _slammed(tmp_path, frames=6, width=64, height=48, sets=FAST):
     scene = tiny_scene(tmp_path, frames=frames, width=width, height=height)
     cfg = load_recipe("synthetic", sets)
     ws = Workspace(tmp_path / "ws")
-    quiet = lambda msg: None  # noqa: E731
+    def quiet(msg: str) -> None:
+        pass
+
     ingest.run(ws, cfg, scene, log=quiet)
     t0 = time.perf_counter()
     slam.run(ws, cfg, log=quiet)

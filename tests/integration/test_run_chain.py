@@ -2,8 +2,8 @@
 
 import json
 
-from pipeline.runner import stage_range
 from pipeline.errors import PipelineError
+from pipeline.runner import stage_range
 from tests.helpers import run_cli, tiny_scene
 
 FAST = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",

@@ -22,7 +22,13 @@ DATA = Path(os.environ.get("SPSLAM_DATA", REPO.parent / "shared" / "data"))
 CASES = [
     # folder, format, frames, (fx, fy, cx, cy), has poses
     ("7scenes-redkitchen-150-199", "7scenes", 50, (585.0, 585.0, 320.0, 240.0), True),
-    ("shelf-box-50", "7scenes", 50, (615.1951904296875, 615.1952514648438, 298.44268798828125, 247.51919555664062), True),
+    (
+        "shelf-box-50",
+        "7scenes",
+        50,
+        (615.1951904296875, 615.1952514648438, 298.44268798828125, 247.51919555664062),
+        True,
+    ),
     ("redwood-livingroom1-5", "redwood", 5, (525.0, 525.0, 319.5, 239.5), True),
     ("redwood-livingroom1-5/RGBD", "redwood", 5, (525.0, 525.0, 319.5, 239.5), True),
     ("icl-livingroom1-micro-211", "redwood", 211, (525.0, 525.0, 319.5, 239.5), False),
@@ -42,7 +48,12 @@ def test_real_recording(name, fmt, count, k, has_poses):
     assert detect_format(path) == fmt
     seq = open_source(path)
     assert seq.format == fmt and seq.num_frames == count
-    assert (seq.intrinsics.fx, seq.intrinsics.fy, seq.intrinsics.cx, seq.intrinsics.cy) == pytest.approx(k)
+    assert (
+        seq.intrinsics.fx,
+        seq.intrinsics.fy,
+        seq.intrinsics.cx,
+        seq.intrinsics.cy,
+    ) == pytest.approx(k)
     assert (seq.intrinsics.width, seq.intrinsics.height) == (640, 480)
     frames = list(seq.frames())
     assert len(frames) == count
@@ -76,4 +87,7 @@ def test_redwood_trajectory_matches_log():
     frames = list(open_source(path).frames())
     rows = np.loadtxt(path / "RGBD" / "trajectory.log", max_rows=4, skiprows=1)
     assert np.allclose(frames[0].pose, rows[:4])
-    assert read_color(frames[0], open_source(path))[1] == (path / "RGBD" / "color" / "00000.jpg").read_bytes()
+    assert (
+        read_color(frames[0], open_source(path))[1]
+        == (path / "RGBD" / "color" / "00000.jpg").read_bytes()
+    )

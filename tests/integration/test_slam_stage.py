@@ -9,8 +9,7 @@ import torch
 from pipeline.checkpoints import list_checkpoints
 from pipeline.mcap_io import ScanReader
 from pipeline.trajectory import read_tum
-from tests.helpers import (assert_one_line_error, copy_sources, kill_cli_after, run_cli,
-                           tiny_scene)
+from tests.helpers import assert_one_line_error, copy_sources, kill_cli_after, run_cli, tiny_scene
 
 FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
         "--set", "tracking.pixels=128", "--set", "mapping.pixels=256",
@@ -47,7 +46,8 @@ def test_slam_outputs(tmp_path, capsys):
         assert prof[section] > 0, section
     assert len(rec["result"]["frame_ms_per_hundred"]) == 1
     assert (ws / "slam" / "poses.mcap").stat().st_size > 0
-    assert not (ws / "checkpoints" / "slam").exists() or not any((ws / "checkpoints" / "slam").rglob("*.pt"))
+    ckpts = ws / "checkpoints" / "slam"
+    assert not ckpts.exists() or not any(ckpts.rglob("*.pt"))
     code, out, _ = run_cli(capsys, "slam", ws, *FAST)
     assert code == 0 and "up to date" in out
 
@@ -77,7 +77,8 @@ def test_slam_without_ingest_is_one_line(tmp_path, capsys):
 
 
 def _assert_same_result(ws_a: Path, ws_b: Path) -> None:
-    assert (ws_a / "slam" / "trajectory.txt").read_text() == (ws_b / "slam" / "trajectory.txt").read_text()
+    traj = Path("slam", "trajectory.txt")
+    assert (ws_a / traj).read_text() == (ws_b / traj).read_text()
     ma, mb = _model(ws_a), _model(ws_b)
     assert ma.keys() == mb.keys()
     for k in ma:

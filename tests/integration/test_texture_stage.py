@@ -31,7 +31,9 @@ def meshed_ws(tmp_path_factory):
     root = tmp_path_factory.mktemp("texture-stage")
     cfg = load_recipe("synthetic", SLAM)
     ws = Workspace(root / "ws")
-    quiet = lambda m: None  # noqa: E731
+    def quiet(msg: str) -> None:
+        pass
+
     ingest.run(ws, cfg, tiny_scene(root, frames=6), log=quiet)
     slam.run(ws, cfg, log=quiet)
     mesh.run(ws, cfg, log=quiet)
@@ -45,7 +47,7 @@ def _copy(src, tmp_path, name="ws"):
 
 
 def _texture_image(mesh: trimesh.Trimesh):
-    material = mesh.visual.material
+    material = getattr(mesh.visual, "material", None)
     return getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
 
 

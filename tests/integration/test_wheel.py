@@ -34,7 +34,8 @@ def _run(args, cwd: Path, env: dict) -> subprocess.CompletedProcess:
 
 
 def _build_wheel(tmp: Path, env: dict) -> Path:
-    """A wheel built from a copy of the project's files (the build writes nothing in the checkout)."""
+    """A wheel built from a copy of the project's files (the build writes nothing in the
+    checkout)."""
     src = tmp / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):

@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
-from benchlib import _seed_list, result_file, result_tag, summarise  # noqa: E402
+from benchlib import _seed_list, result_file, result_tag, summarise
 
 
 def test_summarise_means_and_sample_std_over_seeds():

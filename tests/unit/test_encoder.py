@@ -6,9 +6,19 @@ import torch
 from torch.autograd import gradcheck
 
 from spslam import encoder as encmod
-from spslam.encoder import (SHIPPED_WEIGHTS, EncoderWeightsError, PointEncoder, encode_frame,
-                            file_sha256, frame_points, load_encoder, load_prior_decoder,
-                            save_encoder, seeded_init_, sidecar)
+from spslam.encoder import (
+    SHIPPED_WEIGHTS,
+    EncoderWeightsError,
+    PointEncoder,
+    encode_frame,
+    file_sha256,
+    frame_points,
+    load_encoder,
+    load_prior_decoder,
+    save_encoder,
+    seeded_init_,
+    sidecar,
+)
 from spslam.field import geometry_decoder
 from spslam.volume import CORNER_OFFSETS, pack_coords
 
@@ -167,7 +177,7 @@ def test_pretrained_decoder_round_trip_and_errors(tmp_path):
     assert load_encoder(str(path), 0) is not None  # the encoder loads as before
     field_dec = seeded_init_(geometry_decoder(8, 32, 2, "none"), 0)
     load_prior_decoder(str(path), field_dec, ARCH)
-    for (k, a), b in zip(dec.state_dict().items(), field_dec.state_dict().values()):
+    for (k, a), b in zip(dec.state_dict().items(), field_dec.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
     other = {**ARCH, "point_input": "world"}
     with pytest.raises(EncoderWeightsError, match=r"w.pt: its decoder .*'none'.* does not fit "

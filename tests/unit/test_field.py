@@ -187,7 +187,7 @@ def test_seeded_and_state_dict_round_trip(field):
     ref = field(pts)
     for f in (other, third):
         out = f(pts)
-        assert all(torch.equal(a, b) for a, b in zip(ref, out))
+        assert all(torch.equal(a, b) for a, b in zip(ref, out, strict=True))
     w0 = SceneField(Config(seed=0)).color_decoder[0].weight
     assert torch.equal(w0, SceneField(Config(seed=0)).color_decoder[0].weight)
     assert not torch.equal(w0, SceneField(Config(seed=1)).color_decoder[0].weight)

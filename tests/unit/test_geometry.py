@@ -4,9 +4,16 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from spslam.geometry import (backproject, depth_to_camera_points, matrix_to_pose7,
-                             normals_from_depth, pixel_rays, pose7_to_matrix, pose_to_rt,
-                             quat_to_rotmat)
+from spslam.geometry import (
+    backproject,
+    depth_to_camera_points,
+    matrix_to_pose7,
+    normals_from_depth,
+    pixel_rays,
+    pose7_to_matrix,
+    pose_to_rt,
+    quat_to_rotmat,
+)
 
 K = torch.tensor([[100.0, 0.0, 15.5], [0.0, 110.0, 11.5], [0.0, 0.0, 1.0]])
 IDENTITY7 = torch.tensor([0.0, 0, 0, 0, 0, 0, 1])

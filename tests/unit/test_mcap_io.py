@@ -38,7 +38,7 @@ def test_round_trip_bit_exact(tmp_path):
     np.testing.assert_array_equal(reader.info.K, K)
     got = list(reader)
     assert [f.index for f in got] == [0, 1, 2]
-    for f, (i, t, rgb, depth, pose) in zip(got, src):
+    for f, (i, t, rgb, depth, pose) in zip(got, src, strict=True):
         np.testing.assert_array_equal(f.rgb, rgb)
         np.testing.assert_array_equal(f.depth_raw, depth)
         assert abs(f.timestamp - t) < 1e-6

@@ -38,7 +38,7 @@ def _volume(voxels: np.ndarray) -> SparseVolume:
 
 
 def _grid_voxels(lo, hi) -> np.ndarray:
-    axes = [np.arange(a, b) for a, b in zip(lo, hi)]
+    axes = [np.arange(a, b) for a, b in zip(lo, hi, strict=True)]
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
@@ -174,8 +174,8 @@ def test_clean_removes_small_floating_component():
     assert removed["duplicate_vertices"] == 1
     assert len(fo) == 800 and vo.shape == co.shape and co.dtype == np.uint8
     # colours travel with their vertices
-    lookup = {tuple(np.round(p, 9)): tuple(c) for p, c in zip(v[:-1], col[:-1])}
-    assert all(lookup[tuple(np.round(p, 9))] == tuple(c) for p, c in zip(vo, co))
+    lookup = {tuple(np.round(p, 9)): tuple(c) for p, c in zip(v[:-1], col[:-1], strict=True)}
+    assert all(lookup[tuple(np.round(p, 9))] == tuple(c) for p, c in zip(vo, co, strict=True))
     _, fd, _, rd = clean_mesh(v, f, col, min_component_faces=10, decimate_to=200)
     assert len(fd) <= 210 and rd["decimation_faces"] > 500
 

@@ -271,7 +271,7 @@ def test_metrics_never_mutate_inputs():
     rpe(*args, delta=0.5, unit="seconds")
     associate(args[0], args[2], offset=0.01)
     align(est[:, :3, 3], T[:, :3, 3], mode="sim3")
-    for a, b in zip(args, before):
+    for a, b in zip(args, before, strict=True):
         np.testing.assert_array_equal(a, b)
     for a in args:  # read-only inputs are fine too: nothing is written in place
         a.setflags(write=False)

@@ -7,8 +7,8 @@ import torch
 from torch.autograd import gradcheck
 
 from spslam import native
-from spslam.volume import SparseVolume, dilate_keys, pack_coords
 from spslam.triplane import Triplane
+from spslam.volume import SparseVolume, dilate_keys, pack_coords
 
 pytestmark = pytest.mark.skipif(not native.available(),
                                 reason="the C kernels could not be compiled here")
@@ -42,11 +42,12 @@ def _points(n: int, dtype=torch.float32) -> torch.Tensor:
 
 def _query(vol: SparseVolume, p: torch.Tensor, fused: bool):
     p = p.clone().requires_grad_(True)
-    vol.embeddings.grad = None
+    vol.zero_grad(set_to_none=True)
     with native.use(fused):
         feat, idx, valid = vol.query_valid(p)
         w = torch.arange(feat.numel(), dtype=feat.dtype).reshape(feat.shape).sin()
         (feat * w).sum().backward()
+    assert vol.embeddings.grad is not None
     return feat.detach(), idx, valid, p.grad, vol.embeddings.grad.clone()
 
 
@@ -141,7 +142,7 @@ def test_same_bits_for_any_thread_split(monkeypatch):
         finally:
             torch.set_num_threads(old)
     for other in runs[1:]:
-        assert all(torch.equal(a, b) for a, b in zip(runs[0], other))
+        assert all(torch.equal(a, b) for a, b in zip(runs[0], other, strict=True))
 
 
 def test_usable_only_for_cpu_float_tensors():

@@ -49,7 +49,7 @@ def test_seeded_choice_and_sampling_reproducible():
     assert torch.equal(a.frame_pixels(0)[0], b.frame_pixels(0)[0])
     sa = a.sample([0], 20, torch.Generator().manual_seed(5))
     sb = b.sample([0], 20, torch.Generator().manual_seed(5))
-    assert all(torch.equal(x, y) for x, y in zip(sa, sb))
+    assert all(torch.equal(x, y) for x, y in zip(sa, sb, strict=True))
 
 
 def test_sample_frames_and_indices():
@@ -108,10 +108,11 @@ def test_state_dict_round_trip():
     back.load_state_dict(torch.load(buf, weights_only=True))
     assert back.frame_ids == db.frame_ids
     for fid in db.frame_ids:
-        assert all(torch.equal(a, b) for a, b in zip(back.frame_pixels(fid), db.frame_pixels(fid)))
+        assert all(torch.equal(a, b)
+                   for a, b in zip(back.frame_pixels(fid), db.frame_pixels(fid), strict=True))
     s1 = db.sample([101, 102], 9, torch.Generator().manual_seed(2))
     s2 = back.sample([101, 102], 9, torch.Generator().manual_seed(2))
-    assert all(torch.equal(a, b) for a, b in zip(s1, s2))
+    assert all(torch.equal(a, b) for a, b in zip(s1, s2, strict=True))
     back.add_frame(200, *frame(9))  # still growable after loading
     assert len(back) == 4
     with pytest.raises(ValueError):

@@ -11,8 +11,8 @@ from pipeline.recipes import PRETRAIN_RECIPE, load_pretrain_recipe
 from spslam.encoder import PointEncoder, file_sha256, load_encoder, save_encoder, seeded_init_
 from spslam.field import geometry_decoder
 from spslam.pretrain import PretrainConfig, _step, interpolate_codes, make_view, pretrain
-from spslam.volume import CORNER_OFFSETS, pack_coords, point_voxels
 from spslam.shapes import crop_intrinsics, random_shape, render_depth
+from spslam.volume import CORNER_OFFSETS, pack_coords, point_voxels
 from tests.helpers import assert_one_line_error, run_cli
 
 TINY = PretrainConfig(steps=12, views_per_step=2, width=32, height=24, val_views=4, val_every=4,
@@ -55,7 +55,10 @@ def test_render_depth_of_a_known_sphere():
     K = crop_intrinsics(16, 12, 10.0)
     T = torch.eye(4, dtype=torch.float64)
     T[2, 3] = -2.0  # camera 2 m in front of the origin, looking along +z
-    sphere = lambda p: p.norm(dim=-1) - 0.5  # noqa: E731
+
+    def sphere(p: torch.Tensor) -> torch.Tensor:
+        return p.norm(dim=-1) - 0.5
+
     depth, cos = render_depth(sphere, K, T, 16, 12)
     hit = depth > 0
     assert 0 < int(hit.sum()) < depth.numel() and not bool(hit[0, 0])
@@ -73,7 +76,7 @@ def test_tiny_run_loss_goes_down():
     res = pretrain(cfg)
     assert len(res.train_loss) == cfg.steps and res.val_steps == [0, 10, 20, 30]
     assert res.val_l1[-1] < 0.95 * res.val_l1[0]  # fresh shapes every step: held-out views
-    assert all(t >= l1 for t, l1 in zip(res.val_total, res.val_l1))
+    assert all(t >= l1 for t, l1 in zip(res.val_total, res.val_l1, strict=True))
 
 
 def test_fixed_batch_is_fitted():
@@ -91,7 +94,8 @@ def test_same_seed_same_weights_other_seed_differs(tmp_path):
     before = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled())
     a, b, c = pretrain(cfg), pretrain(cfg), pretrain(replace(cfg, seed=1))
     assert (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()) == before
-    for (k, va), vb in zip(a.encoder.state_dict().items(), b.encoder.state_dict().values()):
+    for (k, va), vb in zip(a.encoder.state_dict().items(), b.encoder.state_dict().values(),
+                           strict=True):
         assert torch.equal(va, vb), k
     assert a.val_l1 == b.val_l1
     assert not torch.equal(a.encoder.net[0].weight, c.encoder.net[0].weight)

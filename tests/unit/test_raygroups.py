@@ -2,12 +2,18 @@
 bits run to run (and whatever the thread count), and a field queried first by concurrent groups
 gives the same result as one whose index was built before."""
 
+import pytest
 import torch
 
 from spslam.mapping import JointOptimisation
 from spslam.raygroups import grouped_backward
 from spslam.selection import select_frames
-from tests.unit.test_refine import _setup, slammed  # noqa: F401  (the fixture)
+from tests.unit.test_refine import _setup, slam_pass
+
+
+@pytest.fixture(scope="module")
+def slammed(tmp_path_factory):
+    return slam_pass(tmp_path_factory)
 
 
 def _iteration(slammed, groups: int, prebuild: bool = True, threads: int | None = None):
@@ -33,7 +39,7 @@ def test_two_groups_equal_one_to_rounding(slammed):
     l1, g1, p1 = _iteration(slammed, 1)
     l2, g2, p2 = _iteration(slammed, 2)
     assert abs(l1 - l2) <= 1e-5 * abs(l1)
-    for a, b in zip(g1, g2):
+    for a, b in zip(g1, g2, strict=True):
         assert torch.allclose(a, b, rtol=1e-3, atol=1e-6)
     assert any(a.abs().sum() > 0 for a in g2)
 
@@ -43,8 +49,8 @@ def test_groups_are_the_same_bits_run_to_run_and_for_any_thread_count(slammed):
     for again in (_iteration(slammed, 2, threads=2), _iteration(slammed, 2, threads=1),
                   _iteration(slammed, 2, prebuild=False, threads=2)):
         assert first[0] == again[0]
-        assert all(torch.equal(a, b) for a, b in zip(first[1], again[1]))
-        assert all(torch.equal(a, b) for a, b in zip(first[2], again[2]))
+        assert all(torch.equal(a, b) for a, b in zip(first[1], again[1], strict=True))
+        assert all(torch.equal(a, b) for a, b in zip(first[2], again[2], strict=True))
 
 
 def test_grouped_backward_weights_the_groups_by_their_rays():

@@ -8,8 +8,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from spslam.recon_metrics import (cull_to_cameras, point_metrics, reconstruction_metrics,
-                                  sample_surface, visible_faces)
+from spslam.recon_metrics import (
+    cull_to_cameras,
+    point_metrics,
+    reconstruction_metrics,
+    sample_surface,
+    visible_faces,
+)
 
 K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
 W, H = 64, 48
@@ -211,7 +216,7 @@ def test_recon_metrics_never_mutate_inputs():
     reconstruction_metrics(mesh, plane(z=2.0), n=2000)
     np.testing.assert_array_equal(mesh.vertices, v0)
     np.testing.assert_array_equal(mesh.faces, f0)
-    for a, b in zip(args, [poses, K, depth]):
+    for a, b in zip(args, [poses, K, depth], strict=True):
         np.testing.assert_array_equal(a, b)
     p = np.random.default_rng(0).normal(size=(100, 3))
     p.setflags(write=False)

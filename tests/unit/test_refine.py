@@ -18,7 +18,11 @@ FAST = ["mapping.iters_first=3", "mapping.iters=2", "tracking.iters=2", "trackin
 
 @pytest.fixture(scope="module")
 def slammed(tmp_path_factory):
-    """(cfg, K, state dict) of a SLAM pass over 6 generated 48x36 frames."""
+    return slam_pass(tmp_path_factory)
+
+
+def slam_pass(tmp_path_factory):
+    """(K, state dict) of a SLAM pass over 6 generated 48x36 frames."""
     import cv2
 
     from pipeline.synth import SynthOptions, generate
@@ -33,7 +37,8 @@ def slammed(tmp_path_factory):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         slam = SpSlam(cfg, K, 48, 36)
-    for rgb_p, d_p in zip(sorted((root / "rgb").iterdir()), sorted((root / "depth").iterdir())):
+    for rgb_p, d_p in zip(sorted((root / "rgb").iterdir()), sorted((root / "depth").iterdir()),
+                          strict=True):
         rgb = torch.from_numpy(cv2.imread(str(rgb_p))[..., ::-1].copy())
         depth = torch.from_numpy(cv2.imread(str(d_p), cv2.IMREAD_UNCHANGED) / 5000.0).float()
         slam.step(rgb, depth)

@@ -176,4 +176,4 @@ def test_backward_deterministic_on_cpu():
                           field.triplane.features.grad.clone()))
     finally:
         torch.use_deterministic_algorithms(previous)
-    assert all(torch.equal(a, b) for a, b in zip(*grads))
+    assert all(torch.equal(a, b) for a, b in zip(*grads, strict=True))

@@ -4,8 +4,14 @@ import re
 
 import numpy as np
 
-from pipeline.report import (metric_rows, plot_ate, plot_mesh_errors, plot_tracking,
-                             plot_trajectory, write_report)
+from pipeline.report import (
+    metric_rows,
+    plot_ate,
+    plot_mesh_errors,
+    plot_tracking,
+    plot_trajectory,
+    write_report,
+)
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -25,7 +25,7 @@ def frames(tmp_path_factory):
     _, poses = read_tum(root / "groundtruth.txt")
     out = []
     for i, (rgb_p, d_p) in enumerate(zip(sorted((root / "rgb").iterdir()),
-                                         sorted((root / "depth").iterdir()))):
+                                         sorted((root / "depth").iterdir()), strict=True)):
         rgb = cv2.imread(str(rgb_p))[..., ::-1].copy()
         depth = cv2.imread(str(d_p), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000
         out.append((torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(poses[i])))

@@ -35,7 +35,8 @@ def write_depth(path: Path, w: int = W, h: int = H, seed: int = 0) -> np.ndarray
     return depth
 
 
-def make_tum(root: Path, rgb_t=(1.0, 1.033, 1.066), depth_t=(1.005, 1.04, 1.07, 5.0), intrinsics=True) -> Path:
+def make_tum(root: Path, rgb_t=(1.0, 1.033, 1.066), depth_t=(1.005, 1.04, 1.07, 5.0),
+             intrinsics=True) -> Path:
     """A TUM-layout folder with 16x12 images and a ground truth at 100 Hz."""
     root.mkdir(parents=True, exist_ok=True)
     rgb_lines = ["# color images", "# timestamp filename"]
@@ -60,8 +61,8 @@ def make_tum(root: Path, rgb_t=(1.0, 1.033, 1.066), depth_t=(1.005, 1.04, 1.07, 
 
 
 def seq_for(root: Path, w: int = W, h: int = H, color_resize: bool = False) -> SourceSequence:
-    return SourceSequence("test", root, Intrinsics(10, 10, w / 2, h / 2, w, h), 1000.0, lambda: iter([]), 0,
-                          color_resize=color_resize)
+    return SourceSequence("test", root, Intrinsics(10, 10, w / 2, h / 2, w, h), 1000.0,
+                          lambda: iter([]), 0, color_resize=color_resize)
 
 
 # ------------------------------------------------------------------------ common helpers
@@ -172,8 +173,10 @@ def test_read_color_resize_when_allowed(tmp_path):
 
 def test_read_depth_roundtrip_and_array(tmp_path):
     depth = write_depth(tmp_path / "d.png")
-    assert np.array_equal(read_depth(SourceFrame(0, 0.0, depth_path=tmp_path / "d.png"), seq_for(tmp_path)), depth)
-    assert np.array_equal(read_depth(SourceFrame(0, 0.0, depth_array=depth), seq_for(tmp_path)), depth)
+    seq = seq_for(tmp_path)
+    from_file = read_depth(SourceFrame(0, 0.0, depth_path=tmp_path / "d.png"), seq)
+    assert np.array_equal(from_file, depth)
+    assert np.array_equal(read_depth(SourceFrame(0, 0.0, depth_array=depth), seq), depth)
 
 
 @pytest.mark.parametrize("image, match", [
@@ -237,7 +240,8 @@ def test_tum_association_poses_and_intrinsics(tmp_path):
     # pose of t=1.033 is the ground truth at t=1.03: translation x=103, yaw 1.03 rad
     assert frames[1].pose[0, 3] == 103
     assert np.allclose(frames[1].pose[:3, :3], Rotation.from_euler("z", [[1.03]]).as_matrix()[0])
-    assert np.array_equal(read_depth(frames[0], seq), cv2.imread(str(frames[0].depth_path), cv2.IMREAD_UNCHANGED))
+    assert np.array_equal(read_depth(frames[0], seq),
+                          cv2.imread(str(frames[0].depth_path), cv2.IMREAD_UNCHANGED))
     assert root / "groundtruth.txt" in seq.files and frames[2].color_path in seq.files
     assert len(list(seq.frames())) == 3  # re-iterable
 
@@ -259,7 +263,8 @@ def _break(root: Path, what: str) -> None:
     elif what == "bad json":
         (root / "intrinsics.json").write_text("{fx: 1")
     elif what == "zero focal":
-        (root / "intrinsics.json").write_text(json.dumps({"fx": 0, "fy": 1, "cx": 1, "cy": 1, "width": W, "height": H}))
+        bad = {"fx": 0, "fy": 1, "cx": 1, "cy": 1, "width": W, "height": H}
+        (root / "intrinsics.json").write_text(json.dumps(bad))
     elif what == "no intrinsics":
         (root / "intrinsics.json").unlink()
     elif what == "bad gt":

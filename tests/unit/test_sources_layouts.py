@@ -18,11 +18,18 @@ from pipeline.sources.images import read_color, read_depth
 W, H = 16, 12
 
 
-def write_image(path: Path, w: int = W, h: int = H, depth: bool = False, seed: int = 0) -> np.ndarray:
-    """Write a random colour (uint8 BGR on disk) or depth (uint16) image; returns what was written."""
+def write_image(
+    path: Path, w: int = W, h: int = H, depth: bool = False, seed: int = 0
+) -> np.ndarray:
+    """Write a random colour (uint8 BGR on disk) or depth (uint16) image; returns what was
+    written."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    img = rng.integers(1, 65535, (h, w), dtype=np.uint16) if depth else rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    img = (
+        rng.integers(1, 65535, (h, w), dtype=np.uint16)
+        if depth
+        else rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    )
     assert cv2.imwrite(str(path), img)
     return img
 
@@ -45,9 +52,24 @@ def make_replica(root: Path, n: int = 3) -> Path:
     for k in range(n):
         write_image(root / "results" / f"frame{k:06d}.jpg", seed=k)
         write_image(root / "results" / f"depth{k:06d}.png", depth=True, seed=k)
-    (root / "traj.txt").write_text("".join(" ".join(f"{v:.12g}" for v in pose(k).ravel()) + "\n" for k in range(n)))
-    (root.parent / "cam_params.json").write_text(json.dumps(
-        {"camera": {"w": W, "h": H, "fx": 8.0, "fy": 8.0, "cx": 7.5, "cy": 5.5, "scale": 6553.5}}))
+    (root / "traj.txt").write_text(
+        "".join(" ".join(f"{v:.12g}" for v in pose(k).ravel()) + "\n" for k in range(n))
+    )
+    (root.parent / "cam_params.json").write_text(
+        json.dumps(
+            {
+                "camera": {
+                    "w": W,
+                    "h": H,
+                    "fx": 8.0,
+                    "fy": 8.0,
+                    "cx": 7.5,
+                    "cy": 5.5,
+                    "scale": 6553.5,
+                }
+            }
+        )
+    )
     return root
 
 
@@ -66,13 +88,18 @@ def test_replica(tmp_path):
 def test_replica_default_intrinsics(tmp_path):
     root = make_replica(tmp_path / "office0")
     (tmp_path / "cam_params.json").unlink()
-    assert open_source(root, fmt="replica").intrinsics == Intrinsics(600, 600, 599.5, 339.5, 1200, 680)
+    assert open_source(root, fmt="replica").intrinsics == Intrinsics(
+        600, 600, 599.5, 339.5, 1200, 680
+    )
 
 
-@pytest.mark.parametrize("text, match", [
-    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 y\n", "line 2"),
-    ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n", "has 1 poses but frame 2 needs one"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 y\n", "line 2"),
+        ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n", "has 1 poses but frame 2 needs one"),
+    ],
+)
 def test_replica_bad_traj(tmp_path, text, match):
     root = make_replica(tmp_path / "office0")
     (root / "traj.txt").write_text(text)
@@ -101,7 +128,7 @@ def make_scannet(root: Path, ids=(0, 2, 10)) -> Path:
         write_image(root / "depth" / f"{k}.png", depth=True, seed=k)
         write_matrix(root / "pose" / f"{k}.txt", pose(k))
     k4 = np.eye(4)
-    k4[:3, :3] = [[9.0, 0, 8.0], [0, 9.5, 6.0], [0, 0, 1]]
+    k4[:3, :3] = np.array([[9.0, 0, 8.0], [0, 9.5, 6.0], [0, 0, 1]])
     write_matrix(root / "intrinsic" / "intrinsic_depth.txt", k4)
     return root
 
@@ -153,7 +180,9 @@ def test_7scenes_noncontiguous_ids_and_default_intrinsics(tmp_path):
     assert [f.index for f in frames] == [0, 1, 2]
     assert [round(f.timestamp * 30) for f in frames] == [15, 17, 21]
     assert np.allclose(frames[1].pose, pose(17))
-    assert np.array_equal(read_depth(frames[2], seq), cv2.imread(str(frames[2].depth_path), cv2.IMREAD_UNCHANGED))
+    assert np.array_equal(
+        read_depth(frames[2], seq), cv2.imread(str(frames[2].depth_path), cv2.IMREAD_UNCHANGED)
+    )
 
 
 def test_7scenes_k_file_and_errors(tmp_path):
@@ -191,8 +220,12 @@ def make_neuralrgbd(root: Path, n: int = 3, depth_dir: str = "depth_filtered") -
     for k in range(n):
         write_image(root / "images" / f"img{k}.png", seed=k)
         write_image(root / depth_dir / f"depth{k}.png", depth=True, seed=k)
-    (root / "poses.txt").write_text("".join(
-        "\n".join(" ".join(f"{v:.12g}" for v in row) for row in pose(k)) + "\n" for k in range(n)))
+    (root / "poses.txt").write_text(
+        "".join(
+            "\n".join(" ".join(f"{v:.12g}" for v in row) for row in pose(k)) + "\n"
+            for k in range(n)
+        )
+    )
     (root / "focal.txt").write_text("12.5\n")
     return root
 
@@ -229,11 +262,17 @@ def make_redwood(root: Path, n: int = 3, color_dir: str = "color") -> Path:
     for k in range(n):
         write_image(data / color_dir / f"{k:05d}.jpg", seed=k)
         write_image(data / "depth" / f"{k:05d}.png", depth=True, seed=k)
-    blocks = [f"{k} {k} {k + 1}\n" + "\n".join(" ".join(f"{v:.12g}" for v in r) for r in pose(k)) for k in range(n)]
+    blocks = [
+        f"{k} {k} {k + 1}\n" + "\n".join(" ".join(f"{v:.12g}" for v in r) for r in pose(k))
+        for k in range(n)
+    ]
     (data / "trajectory.log").write_text("\n".join(blocks) + "\n")
     # column-major: fx, 0, 0, 0, fy, 0, cx, cy, 1
-    (root / "camera_primesense.json").write_text(json.dumps(
-        {"width": W, "height": H, "intrinsic_matrix": [9.0, 0, 0, 0, 9.5, 0, 7.0, 5.0, 1]}))
+    (root / "camera_primesense.json").write_text(
+        json.dumps(
+            {"width": W, "height": H, "intrinsic_matrix": [9.0, 0, 0, 0, 9.5, 0, 7.0, 5.0, 1]}
+        )
+    )
     return root
 
 
@@ -268,14 +307,16 @@ def test_redwood_bad_inputs(tmp_path):
     log.write_text("\n".join(lines[:7]) + "\n")
     with pytest.raises(InputError, match="incomplete pose"):
         open_source(root, fmt="redwood")
-    (root / "camera_primesense.json").write_text('{"width": 16, "height": 12, "intrinsic_matrix": [1, 2]}')
+    (root / "camera_primesense.json").write_text(
+        '{"width": 16, "height": 12, "intrinsic_matrix": [1, 2]}'
+    )
     with pytest.raises(InputError, match="malformed intrinsics"):
         open_source(root, fmt="redwood")
     with pytest.raises(InputError, match="missing color"):
         open_source(tmp_path, fmt="redwood")
 
 
-# ------------------------------------------------------------------------ real frames (MIT, tests/data)
+# ------------------------------------------------------------- real frames (MIT, tests/data)
 
 REDWOOD = Path(__file__).resolve().parents[1] / "data" / "redwood-livingroom1-2"
 
@@ -285,8 +326,15 @@ def test_redwood_real_frames():
     assert seq.format == "redwood" and seq.num_frames == 2
     assert seq.intrinsics == Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)
     frames = list(seq.frames())
-    assert np.allclose(frames[1].pose[:3, 3], [-0.31035872146799454, 0.5963093994288613, 2.126036136362892])
+    assert np.allclose(
+        frames[1].pose[:3, 3], [-0.31035872146799454, 0.5963093994288613, 2.126036136362892]
+    )
     depth = read_depth(frames[1], seq)
-    assert np.array_equal(depth, cv2.imread(str(REDWOOD / "RGBD" / "depth" / "00001.png"), cv2.IMREAD_UNCHANGED))
+    assert np.array_equal(
+        depth, cv2.imread(str(REDWOOD / "RGBD" / "depth" / "00001.png"), cv2.IMREAD_UNCHANGED)
+    )
     rgb, data = read_color(frames[0], seq)
-    assert rgb.shape == (480, 640, 3) and data == (REDWOOD / "RGBD" / "color" / "00000.jpg").read_bytes()
+    assert (
+        rgb.shape == (480, 640, 3)
+        and data == (REDWOOD / "RGBD" / "color" / "00000.jpg").read_bytes()
+    )

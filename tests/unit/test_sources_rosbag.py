@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,22 +24,32 @@ Time = TS.types["builtin_interfaces/msg/Time"]
 ROI = TS.types["sensor_msgs/msg/RegionOfInterest"]
 
 
-def header(t: float) -> object:
+def header(t: float) -> Any:
     return Header(stamp=Time(sec=int(t), nanosec=int(round((t % 1) * 1e9))), frame_id="camera")
 
 
-def image_msg(t: float, array: np.ndarray, encoding: str) -> object:
+def image_msg(t: float, array: np.ndarray, encoding: str) -> Any:
     h, w = array.shape[:2]
     data = np.ascontiguousarray(array).view(np.uint8).reshape(-1)
     return Image(header=header(t), height=h, width=w, encoding=encoding, is_bigendian=0,
                  step=data.size // h, data=data)
 
 
-def info_msg(t: float) -> object:
+def info_msg(t: float) -> Any:
     k = np.array([10.0, 0, 7.5, 0, 11.0, 5.5, 0, 0, 1])
-    return CameraInfo(header=header(t), height=H, width=W, distortion_model="plumb_bob", d=np.zeros(5), k=k,
-                      r=np.eye(3).ravel(), p=np.zeros(12), binning_x=0, binning_y=0,
-                      roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
+    return CameraInfo(
+        header=header(t),
+        height=H,
+        width=W,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=k,
+        r=np.eye(3).ravel(),
+        p=np.zeros(12),
+        binning_x=0,
+        binning_y=0,
+        roi=ROI(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+    )
 
 
 def frames_data(n: int = 3):
@@ -48,17 +59,29 @@ def frames_data(n: int = 3):
     return colours, depths
 
 
-def write_bag(path: Path, storage=StoragePlugin.MCAP, color_enc="rgb8", depth_enc="16UC1", depth_offset=0.005,
-              info=True, n=3, crop_depth=False) -> tuple[list, list]:
+def write_bag(
+    path: Path,
+    storage=StoragePlugin.MCAP,
+    color_enc="rgb8",
+    depth_enc="16UC1",
+    depth_offset=0.005,
+    info=True,
+    n=3,
+    crop_depth=False,
+) -> tuple[list, list]:
     """A bag with /camera/color/image_raw, /camera/depth/image_rect_raw and CameraInfo at 30 Hz."""
     colours, depths = frames_data(n)
     with Writer(path, version=9, storage_plugin=storage) as writer:
         conns = {
             "c": writer.add_connection("/camera/color/image_raw", Image.__msgtype__, typestore=TS),
-            "d": writer.add_connection("/camera/depth/image_rect_raw", Image.__msgtype__, typestore=TS),
+            "d": writer.add_connection(
+                "/camera/depth/image_rect_raw", Image.__msgtype__, typestore=TS
+            ),
         }
         if info:
-            conns["i"] = writer.add_connection("/camera/color/camera_info", CameraInfo.__msgtype__, typestore=TS)
+            conns["i"] = writer.add_connection(
+                "/camera/color/camera_info", CameraInfo.__msgtype__, typestore=TS
+            )
         for k in range(n):
             t = 100.0 + k / 30
             c = colours[k][:, :, ::-1] if color_enc == "bgr8" else colours[k]
@@ -66,11 +89,16 @@ def write_bag(path: Path, storage=StoragePlugin.MCAP, color_enc="rgb8", depth_en
                 c = np.concatenate([c, np.full((H, W, 1), 255, np.uint8)], axis=2)
             d = depths[k].astype(np.float32) / 1000 if depth_enc == "32FC1" else depths[k]
             d = np.ascontiguousarray(d[:, :-2]) if crop_depth else d
-            msgs = [("c", image_msg(t, c, color_enc)), ("d", image_msg(t + depth_offset, d, depth_enc))]
+            msgs = [
+                ("c", image_msg(t, c, color_enc)),
+                ("d", image_msg(t + depth_offset, d, depth_enc)),
+            ]
             if info:
                 msgs.append(("i", info_msg(t)))
             for key, msg in msgs:
-                writer.write(conns[key], int((t + 0.001) * 1e9), TS.serialize_cdr(msg, msg.__msgtype__))
+                writer.write(
+                    conns[key], int((t + 0.001) * 1e9), TS.serialize_cdr(msg, msg.__msgtype__)
+                )
     return colours, depths
 
 
@@ -135,7 +163,9 @@ def test_topic_override_and_unassociable(tmp_path):
     bag = tmp_path / "rec"
     write_bag(bag, depth_offset=0.015)
     assert open_source(bag, max_time_diff=0.02).num_frames == 3
-    with pytest.raises(InputError, match="no depth stamp on /camera/depth/image_rect_raw within 0.01 s"):
+    with pytest.raises(
+        InputError, match="no depth stamp on /camera/depth/image_rect_raw within 0.01 s"
+    ):
         open_source(bag, max_time_diff=0.01)
     with pytest.raises(InputError, match="not an Image topic"):
         open_source(bag, color_topic="/nope")
@@ -164,5 +194,7 @@ def test_corrupt_bag_is_an_input_error(tmp_path):
 def test_colour_and_depth_sizes_must_agree(tmp_path):
     bag = tmp_path / "rec"
     write_bag(bag, crop_depth=True)
-    with pytest.raises(InputError, match="is 16x12 but depth topic /camera/depth/image_rect_raw is 14x12"):
+    with pytest.raises(
+        InputError, match="is 16x12 but depth topic /camera/depth/image_rect_raw is 14x12"
+    ):
         open_source(bag)

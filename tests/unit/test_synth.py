@@ -50,21 +50,28 @@ def _poses(root: Path) -> list[np.ndarray]:
     return [synth.parse_pose_line(" ".join(r)) for r in _list(root / "groundtruth.txt")]
 
 
+def _imread(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    assert img is not None, f"cannot read {path}"
+    return img
+
+
 def _depth(root: Path, i: int) -> np.ndarray:
     stamp = _list(root / "depth.txt")[i][0]
-    return cv2.imread(str(root / "depth" / f"{stamp}.png"), cv2.IMREAD_UNCHANGED)
+    return _imread(root / "depth" / f"{stamp}.png")
 
 
 def _rgb(root: Path, i: int) -> np.ndarray:
     stamp = _list(root / "rgb.txt")[i][0]
-    return cv2.imread(str(root / "rgb" / f"{stamp}.png"), cv2.IMREAD_UNCHANGED)[..., ::-1]
+    return _imread(root / "rgb" / f"{stamp}.png")[..., ::-1]
 
 
 def _backproject(depth_m, intr, pose, shift=0.0) -> tuple[np.ndarray, np.ndarray]:
     """World points (N, 3) of the valid pixels and their (v, u) indices (N, 2)."""
     v, u = np.nonzero(depth_m > 0)
     z = depth_m[v, u]
-    cam = np.stack([(u - intr["cx"] - shift) / intr["fx"] * z, (v - intr["cy"] - shift) / intr["fy"] * z, z], 1)
+    cam = np.stack([(u - intr["cx"] - shift) / intr["fx"] * z,
+                    (v - intr["cy"] - shift) / intr["fy"] * z, z], 1)
     return cam @ pose[:3, :3].T + pose[:3, 3], np.stack([v, u], 1)
 
 
@@ -76,7 +83,8 @@ def test_layout_and_formats(clean):
     res, calls = clean
     root = res.root
     assert calls == [(i, 6) for i in range(1, 7)]
-    assert res.frames == 6 and res.mesh_path == root / "mesh.ply" and res.trajectory_path == root / "groundtruth.txt"
+    assert res.frames == 6 and res.mesh_path == root / "mesh.ply"
+    assert res.trajectory_path == root / "groundtruth.txt"
     stamps = synth.timestamps(6, 30.0)
     assert stamps[:2] == ["1000.000000", "1000.033333"]
     for kind in ("rgb", "depth"):
@@ -162,18 +170,21 @@ def test_path_is_smooth_and_clear():
         assert step.max() < 0.02 and turn.max() < 2.0 and step.min() > 0.002
         assert _dist(rc, poses[:, :3, 3]).min() >= 0.4
         rot = poses[:, :3, :3]
-        np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
+        np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1),
+                                   np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
         assert np.allclose(np.linalg.det(rot), 1.0)
         # the camera's down axis points roughly down the world z axis (hand-held, upright)
         assert (poses[:, 2, 1] < -0.7).all()
     # prefix property: a shorter sequence is the start of the longer one
     short = synth.camera_poses(0, np.arange(6) / 30.0, raycaster(build_scene(0)))
-    np.testing.assert_allclose(short, synth.camera_poses(0, np.arange(300) / 30.0, raycaster(build_scene(0)))[:6])
+    long = synth.camera_poses(0, np.arange(300) / 30.0, raycaster(build_scene(0)))
+    np.testing.assert_allclose(short, long[:6])
 
 
 def test_seed_changes_scene_and_path():
     a, b = build_scene(0), build_scene(1)
-    assert not all(np.array_equal(x.vertices, y.vertices) for x, y in zip(a.objects, b.objects))
+    assert not all(np.array_equal(x.vertices, y.vertices)
+                   for x, y in zip(a.objects, b.objects, strict=True))
     pa = synth.camera_poses(0, np.arange(3) / 30.0, raycaster(a))
     pb = synth.camera_poses(1, np.arange(3) / 30.0, raycaster(b))
     assert np.abs(pa - pb).max() > 0.05

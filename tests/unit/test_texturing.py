@@ -6,8 +6,16 @@ import pytest
 import torch
 import trimesh
 
-from spslam.texturing import (PhotometricBaker, bake_field, dilate, face_normals, rasterise,
-                              surface_points, top_down_view, unwrap)
+from spslam.texturing import (
+    PhotometricBaker,
+    bake_field,
+    dilate,
+    face_normals,
+    rasterise,
+    surface_points,
+    top_down_view,
+    unwrap,
+)
 
 # the unit square z = 0 as two counter-clockwise triangles, UV = (x, y)
 SQUARE_V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)

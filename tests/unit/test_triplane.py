@@ -26,7 +26,8 @@ def linear_planes(tp: Triplane) -> None:
 
 
 def expected_linear(p: torch.Tensor) -> torch.Tensor:
-    return sum((k + 1) * (p[:, a] + 2 * p[:, b]) for k, (a, b) in enumerate(PLANES))
+    terms = [(k + 1) * (p[:, a] + 2 * p[:, b]) for k, (a, b) in enumerate(PLANES)]
+    return torch.stack(terms).sum(0)
 
 
 def test_empty_then_ensure_covers_aligned():
@@ -111,7 +112,8 @@ def _autograd_reference(tp: Triplane, p: torch.Tensor) -> torch.Tensor:
 
     size = [int(n) for n in tp.size]
     g = p / tp.cell - tp.origin.to(p)
-    out, row = None, 0
+    out: torch.Tensor | None = None
+    row = 0
     for a, b in PLANES:
         plane = tp.features[row:row + size[a] * size[b]].view(1, size[a], size[b], -1)
         row += size[a] * size[b]
@@ -120,6 +122,7 @@ def _autograd_reference(tp: Triplane, p: torch.Tensor) -> torch.Tensor:
         f = F.grid_sample(plane.permute(0, 3, 1, 2), grid, mode="bilinear",
                           padding_mode="zeros", align_corners=True)
         out = f if out is None else out + f
+    assert out is not None
     return out[0, :, :, 0].transpose(0, 1)
 
 
