@@ -8,7 +8,7 @@ drift cost when tracking is perfect. The curve gives the ATE of all frames so fa
 frame.
 
     python bench/bench_ba_floor.py --case clean --seeds 0,1
-    python bench/bench_ba_floor.py --case clean --set mapping.lr_pose=0.0005
+    python bench/bench_ba_floor.py --case clean --set mapping.lr.pose=0.0005
 """
 
 from __future__ import annotations
@@ -58,9 +58,9 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
     if got is None:
         return {"case": name, "skipped": "source not present"}
     ws, cfg = got
-    if not cfg.tracking.enabled or not cfg.mapping.optimize_poses:
+    if not cfg.tracking.enabled or not cfg.mapping.optimise_poses:
         raise SystemExit("bench_ba_floor measures mapping's pose optimisation: keep "
-                         "tracking.enabled and mapping.optimize_poses true")
+                         "tracking.enabled and mapping.optimise_poses true")
     setup_torch(cfg)
     reader = ScanReader(ws.artifact("ingest", "scan"))
     K = torch.tensor(reader.info.K, dtype=torch.float32)

@@ -111,7 +111,7 @@ def summarise(name: str, runs: list[dict]) -> dict:
 
 def result_tag(quick: bool, cases: list[str], seeds: list[int], sets: list[str]) -> str:
     """The results file's suffix: what was asked for, so runs with other options do not
-    overwrite each other (``-quick-clean-seeds0_1-mapping.lr_pose0.0005``)."""
+    overwrite each other (``-quick-clean-seeds0_1-mapping.lr.pose0.0005``)."""
     tag = "-quick" if quick else ""
     tag += "".join(f"-{n}" for n in cases)
     tag += f"-seeds{'_'.join(map(str, seeds))}" if seeds else ""
@@ -120,7 +120,7 @@ def result_tag(quick: bool, cases: list[str], seeds: list[int], sets: list[str])
 
 
 def result_file(base: Path, ext: str) -> Path:
-    """``base`` + ``ext``: the tag's dots (``-mapping.lr_pose0.0005``) are not a suffix to replace
+    """``base`` + ``ext``: the tag's dots (``-mapping.lr.pose0.0005``) are not a suffix to replace
     (``Path.with_suffix`` would cut the name at the last one)."""
     return base.with_name(base.name + ext)
 

@@ -9,72 +9,32 @@ and a numeric field is ``Annotated`` with its :class:`Range`. ``from_dict`` chec
 it builds the config, so a bad value fails before any work starts, naming the key and the
 allowed values.
 
-``from_dict`` builds a :class:`Config` from nested plain data; ``to_dict`` is its inverse, so the
-resolved config can be saved and reloaded exactly.
+``from_dict`` builds a :class:`Config` from nested plain data (a
+:class:`spslam.checked.ConfigError` names a bad key or value); ``to_dict`` is its inverse, so the
+resolved config can be saved and reloaded exactly. The checking machinery is
+:mod:`spslam.checked`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import re
-import typing
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Annotated, Any, Literal
 
-
-class ConfigError(ValueError):
-    """A recipe or override names an unknown key or gives a value of the wrong type or range."""
-
-
-@dataclass(frozen=True)
-class Range:
-    """The valid values of a numeric field: ``lo <= v`` (``lo < v`` when ``open_lo``), ``v <= hi``
-    (None: unbounded), and none of ``exclude``."""
-
-    lo: float | None = None
-    hi: float | None = None
-    open_lo: bool = False
-    exclude: tuple = ()
-
-    def allows(self, v: float) -> bool:
-        if self.lo is not None and (v <= self.lo if self.open_lo else v < self.lo):
-            return False
-        return (self.hi is None or v <= self.hi) and v not in self.exclude
-
-    def describe(self) -> str:
-        """E.g. '> 0', '>= 0 and not 1', 'in [-1, 1]'."""
-        if self.lo is not None and self.hi is not None:
-            text = f"in [{self.lo:g}, {self.hi:g}]"
-        elif self.lo is not None:
-            text = f"{'>' if self.open_lo else '>='} {self.lo:g}"
-        else:
-            text = f"<= {self.hi:g}"
-        return text + "".join(f" and not {x:g}" for x in self.exclude)
+from .checked import (
+    Checked,
+    Fraction,
+    NonNeg,
+    NonNegInt,
+    Pattern,
+    Pos,
+    PosInt,
+    Range,
+    build,
+)
 
 
 @dataclass(frozen=True)
-class Pattern:
-    """The valid values of a string field: a full match of ``regex``, described as ``text``."""
-
-    regex: str
-    text: str
-
-    def allows(self, v: str) -> bool:
-        return re.fullmatch(self.regex, v) is not None
-
-    def describe(self) -> str:
-        return f"one of {self.text}"
-
-
-Pos = Annotated[float, Range(0.0, open_lo=True)]
-NonNeg = Annotated[float, Range(0.0)]
-Fraction = Annotated[float, Range(0.0, 1.0)]
-PosInt = Annotated[int, Range(1)]
-NonNegInt = Annotated[int, Range(0)]
-
-
-@dataclass(frozen=True)
-class VolumeConfig:
+class VolumeConfig(Checked):
     voxel_size: Pos = 0.04
     """Edge of a sparse voxel in metres."""
     truncation: Pos = 0.08
@@ -85,18 +45,16 @@ class VolumeConfig:
     """Fuse new encoded voxels into the global volume by weighted averaging (the paper: True).
     False: only insert corners not yet allocated, so the encoded priors initialise the map and
     mapping alone changes it afterwards. False is the default because it tracked better in every
-    case measured here (300-frame 640x480 clean generated scene, shipped encoder weights: ATE
-    0.53 cm fusion off against 4.8 cm with 'residual' fusion; fusing re-observed corners moves a
-    surface mapping has already fitted, and tracking then follows it). With ground-truth poses
-    fusion gives the better mesh (bench-priors); see the README. With the pretrained decoder the
-    gap is smaller but remains (noisy 300-frame scene, seed 0: ATE 0.579 cm on, 0.216 cm off)."""
+    case measured (fusing re-observed corners moves a surface mapping has already fitted, and
+    tracking then follows it); with ground-truth poses fusion gives the better mesh. The numbers:
+    README, "Defaults, measured"."""
     fusion_mode: Literal["average", "residual"] = "residual"
     """What the weighted average updates. 'average' (the paper's equation on the embeddings):
     ``V_g = (V_g W_g + V_m W_m) / (W_g + W_m)``, which also pulls embeddings that mapping has
     optimised back towards the new frame's raw codes. 'residual': the same average of the encoded
     codes (the prior), with the embeddings moved by the prior's change, so what mapping learned
-    on top of the prior is kept. With the shipped encoder weights, on the 60-frame 320x240 clean
-    generated scene: ATE 1.20 cm ('average'), 0.49 cm ('residual'), 0.21 cm (fusion off)."""
+    on top of the prior is kept (it tracked better than 'average': README, "Defaults,
+    measured")."""
     max_depth: Pos = 10.0
     """Depth readings beyond this (metres) are ignored when encoding and sampling."""
     min_depth: NonNeg = 0.1
@@ -109,7 +67,7 @@ class VolumeConfig:
 
 
 @dataclass(frozen=True)
-class EncoderConfig:
+class EncoderConfig(Checked):
     hidden: PosInt = 64
     """Width of the point encoder's hidden layers (3 FC layers: 6 -> 64 -> 64 -> 64 -> 8)."""
     weights: str = "shipped"
@@ -132,13 +90,13 @@ class EncoderConfig:
     """Pixel offset used to estimate normals from the depth image by finite differences."""
     pixel_stride: PosInt = 2
     """Encode every pixel_stride-th pixel per image axis (normals still use the full image).
-    1 encodes every pixel (about 2.3 times the cost of 2; the README gives the measured costs per
-    frame); at 2 a 4 cm voxel face at 3 m still holds ~40 points. The corner weights
+    1 encodes every pixel (the README gives the measured costs per frame); at 2 a 4 cm voxel face
+    at 3 m still holds ~40 points. The corner weights
     min(n / full_weight_points, 1) see the reduced density."""
 
 
 @dataclass(frozen=True)
-class TriplaneConfig:
+class TriplaneConfig(Checked):
     cell: Pos = 0.04
     """Cell size of the colour feature planes in metres."""
     feat_dim: PosInt = 32
@@ -150,7 +108,7 @@ class TriplaneConfig:
 
 
 @dataclass(frozen=True)
-class DecoderConfig:
+class DecoderConfig(Checked):
     hidden: PosInt = 32
     """Hidden width of the geometry and colour decoders (2 layers each)."""
     layers: PosInt = 2
@@ -161,11 +119,11 @@ class DecoderConfig:
     decoder is translation-invariant and the one pretrained with the encoder fits it), 'world'
     (the world coordinates) or 'periodic' (sin and cos of 2 pi x / voxel size per axis). A world-
     coordinate decoder fitted on the first frames cannot decode the codes of surfaces facing other
-    ways (measured on the noisy 60-frame scene: a wall missing after 5 iterations per step)."""
+    ways (README, "The method, as implemented")."""
 
 
 @dataclass(frozen=True)
-class RenderConfig:
+class RenderConfig(Checked):
     n_uniform: PosInt = 32
     """Nc: samples uniformly spread in [near_factor * D, far_factor * D]."""
     n_surface: PosInt = 11
@@ -180,7 +138,7 @@ class RenderConfig:
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossConfig(Checked):
     rgb: NonNeg = 10.0
     """lambda_rgb."""
     depth: NonNeg = 0.1
@@ -192,7 +150,7 @@ class LossConfig:
 
 
 @dataclass(frozen=True)
-class TrackingConfig:
+class TrackingConfig(Checked):
     enabled: bool = True
     """False uses the ground-truth poses (mapping-only runs and ablations)."""
     pixels: PosInt = 1024
@@ -211,20 +169,42 @@ class TrackingConfig:
     """Start each frame from a constant-velocity prediction."""
     resample: bool = False
     """False (default) draws one batch of pixels per frame, so the losses compared to keep the
-    best pose are of the same pixels; True draws new pixels every iteration (the paper). Measured
-    with the whole chain on the 300-frame 640x480 generated scenes: clean ATE 0.529 -> 0.490 cm,
-    noisy 0.720 -> 0.379 cm, F1 99.0 -> 99.1 / 99.2 %; the tracker alone, from a ground-truth
-    constant-velocity start on a ground-truth map, ends 0.28 cm off resampling, 0.20 without."""
+    best pose are of the same pixels; True draws new pixels every iteration (the paper). False
+    tracked better (README, "Defaults, measured")."""
 
 
 @dataclass(frozen=True)
-class PixelDBConfig:
+class PixelDBConfig(Checked):
     per_frame: PosInt = 15000
     """Mk: pixels of every frame kept in the runtime pixel database."""
 
 
 @dataclass(frozen=True)
-class MappingConfig:
+class LearningRates(Checked):
+    """Adam learning rates of the scene field and the poses (``mapping.lr``, ``refine.lr``)."""
+
+    embed: NonNeg = 0.004
+    """The voxel embeddings."""
+    plane: NonNeg = 0.004
+    """The tri-planes."""
+    decoder: NonNeg = 0.001
+    """Both decoders."""
+    pose: NonNeg = 0.001
+    """The optimised poses."""
+
+
+@dataclass(frozen=True)
+class CheckpointConfig(Checked):
+    """In-stage checkpoints of a long stage (``slam.checkpoint``, ``refine.checkpoint``)."""
+
+    every: PosInt = 50
+    """Save the whole state every this many steps (slam: frames, refine: iterations)."""
+    keep: NonNegInt = 2
+    """Complete checkpoints kept on disk."""
+
+
+@dataclass(frozen=True)
+class MappingConfig(Checked):
     every: PosInt = 5
     """Map every this many frames."""
     pixels: PosInt = 2048
@@ -232,9 +212,9 @@ class MappingConfig:
     iters: NonNegInt = 20
     """Im: mapping iterations per mapping step."""
     iters_first: NonNegInt = 300
-    """Mapping iterations on the first frame, when the decoders are still untrained (at 100 the
-    first map's loss was still 0.39 on the 640x480 generated scene; at 300, 0.016)."""
-    holdout_every: Annotated[int, Range(0, exclude=(1,))] = 0
+    """Mapping iterations on the first frame, when the decoders are still untrained (100 left the
+    first map's loss far from converged: README, "Defaults, measured")."""
+    heldout_every: Annotated[int, Range(0, exclude=(1,))] = 0
     """0: every frame feeds the map. k > 0: frames with (index + 1) % k == 0 are tracked but
     neither fused into the volume nor stored in the pixel database, so they never enter mapping
     (set eval.heldout_every to the same k to measure rendering on unseen views)."""
@@ -249,15 +229,9 @@ class MappingConfig:
     frame."""
     covis_samples: PosInt = 256
     """Pixels per frame projected to estimate co-visibility."""
-    lr_embed: NonNeg = 0.004
-    """Learning rate of the voxel embeddings."""
-    lr_plane: NonNeg = 0.004
-    """Learning rate of the tri-planes."""
-    lr_decoder: NonNeg = 0.001
-    """Learning rate of both decoders."""
-    lr_pose: NonNeg = 0.001
-    """Learning rate of the selected frames' poses."""
-    optimize_poses: bool = True
+    lr: LearningRates = field(default_factory=LearningRates)
+    """Adam learning rates of a mapping step (the poses: the selected frames')."""
+    optimise_poses: bool = True
     """Optimise the selected frames' poses with the map (the paper). False keeps tracked poses."""
     strategy: Literal["pixeldb", "keyframe"] = "pixeldb"
     """'pixeldb' (the paper's) or 'keyframe' (the KF-strategy ablation)."""
@@ -270,11 +244,9 @@ class MappingConfig:
 
 
 @dataclass(frozen=True)
-class SlamConfig:
-    checkpoint_every: PosInt = 50
-    """Save the whole SLAM state every this many frames."""
-    keep_checkpoints: NonNegInt = 2
-    """Complete checkpoints kept on disk."""
+class SlamConfig(Checked):
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    """Save the whole SLAM state every ``checkpoint.every`` frames."""
     deterministic: bool = True
     """Use deterministic algorithms (bitwise reproducible on the CPU)."""
     threads: NonNegInt = 0
@@ -290,7 +262,7 @@ class SlamConfig:
 
 
 @dataclass(frozen=True)
-class IngestConfig:
+class IngestConfig(Checked):
     format: Literal["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd", "redwood",
                     "rosbag"] = "auto"
     """Source layout: auto, tum, replica, scannet, 7scenes, neuralrgbd, redwood, rosbag."""
@@ -307,7 +279,7 @@ class IngestConfig:
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalConfig(Checked):
     max_time_diff: NonNeg = 0.02
     """Maximum timestamp difference (s) when associating estimated and ground-truth poses."""
     align: Literal["se3", "sim3", "none"] = "se3"
@@ -337,7 +309,7 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
-class MeshConfig:
+class MeshConfig(Checked):
     step: Pos = 0.02
     """Marching-cubes grid step in metres (the surface is extracted on a global grid of this
     spacing, over the allocated voxels only)."""
@@ -349,8 +321,8 @@ class MeshConfig:
     also removes faces behind every camera's observed depth by more than ``tolerance``."""
     tolerance: NonNeg = 0.03
     """Depth-test tolerance of the 'frustum+depth' rule, metres. The same as the evaluation's
-    ground-truth culling (eval.cull_tolerance): with 0.05 more grazing-angle faces survive than
-    in the culled ground truth, which cost about 5 points of precision on a generated scene."""
+    ground-truth culling (eval.cull_tolerance): a larger one keeps grazing-angle faces that the
+    culled ground truth lacks, which costs precision."""
     frame_stride: PosInt = 1
     """Cull against every frame_stride-th camera (and depth frame)."""
     min_component_faces: NonNegInt = 50
@@ -363,58 +335,45 @@ class MeshConfig:
 
 
 @dataclass(frozen=True)
-class RefineConfig:
+class RefineConfig(Checked):
     iters: NonNegInt = 1000
     """K: joint iterations over all frames after the SLAM pass (0 passes the slam outputs
-    through unchanged); an iteration costs about one mapping iteration of as many rays. On one
-    300-frame 640x480 clean generated scene's SLAM pass (ATE 0.600 cm): 200 iterations 0.582,
-    600 0.497, 1000 0.470-0.477 cm (lr_pose 0.001-0.0005; 110-130 s, a third of the SLAM pass).
-    Mostly the frame-to-frame jitter goes (RPE over 5 frames 0.36 -> 0.12 cm); the slow drift
-    along the path falls less (0.52 -> 0.46 cm)."""
+    through unchanged); an iteration costs about one mapping iteration of as many rays (README,
+    "Defaults, measured", for what more iterations buy)."""
     pixels: PosInt = 2048
     """Rays per iteration, stratified over every frame of the pixel database (pixels / N each,
     at least one)."""
-    lr_embed: NonNeg = 0.004
-    """Learning rate of the voxel embeddings (mapping's)."""
-    lr_plane: NonNeg = 0.004
-    """Learning rate of the tri-planes (mapping's)."""
-    lr_decoder: NonNeg = 0.001
-    """Learning rate of both decoders (mapping's)."""
-    lr_pose: NonNeg = 0.0005
-    """Learning rate of the poses. Half mapping's. On the 300-frame scene (1000 iterations)
-    0.0005 and 0.001 gave 0.477 and 0.470 cm, 0.0003 0.512 at 600 iterations and 0.0001 0.582 at
-    200; on a 40-frame 160x120 scene with 200 iterations 0.0001 had been best."""
-    lr_final: NonNeg = 0.1
+    lr: LearningRates = field(default_factory=lambda: LearningRates(pose=0.0005))
+    """Adam learning rates at the first iteration: mapping's, the pose's halved (README,
+    "Defaults, measured")."""
+    lr_final: Fraction = 0.1
     """The learning rates fall linearly to this fraction of their value at the last iteration."""
-    optimize_poses: bool = True
+    optimise_poses: bool = True
     """Optimise every frame's pose with the map. False refines the map only."""
     anchor_first: bool = False
     """Keep frame 0's pose fixed (True, as mapping does). False (default) lets it move with the
     others: after the SLAM pass the map fixes the world frame, and frame 0 is the one frame the
-    map was not fitted to (it is never moved by mapping), so it ends up the trajectory's outlier
-    (1.5-1.7 cm after alignment on the 300-frame clean generated scene, against 0.6 cm RMSE), and
-    a mesh placed in the ground-truth world by the first pose inherits that error. Measured there:
-    F1 92.8 % anchored, 95.2 % free (same slam pass), ATE unchanged (0.63 cm)."""
+    map was not fitted to (it is never moved by mapping), so it ends up the trajectory's outlier,
+    and a mesh placed in the ground-truth world by the first pose inherits that error (README,
+    "Defaults, measured")."""
     eval_pixels: PosInt = 256
     """Stored pixels per frame (the first ones: a random sample) on which the loss before and
     after refinement is measured, with deterministic bin-midpoint samples."""
-    checkpoint_every: PosInt = 50
-    """Save the whole refinement state every this many iterations."""
-    keep_checkpoints: NonNegInt = 2
-    """Complete checkpoints kept on disk."""
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    """Save the whole refinement state every ``checkpoint.every`` iterations."""
 
 
 @dataclass(frozen=True)
-class TextureConfig:
+class TextureConfig(Checked):
     size: Annotated[int, Range(16)] = 2048
     """Width and height of the square texture atlas, texels."""
     padding: NonNegInt = 4
     """Texels between the charts of the atlas (xatlas), and the seam dilation in texels."""
     max_faces: NonNegInt = 10000
     """Meshes with more faces are decimated (quadric edge collapse) to this many before the UV
-    unwrap: xatlas takes about 0.3 ms per face on 2 CPU cores (3 s at 10k faces, minutes at
-    100k). The textured mesh is the light deliverable, its texture carries the colour detail;
-    mesh.ply keeps the full geometry. 0 keeps every face."""
+    unwrap, whose time grows with the faces (README, "Defaults, measured"). The textured mesh is
+    the light deliverable, its texture carries the colour detail; mesh.ply keeps the full
+    geometry. 0 keeps every face."""
     mode: Literal["field", "photometric"] = "field"
     """Texel colours: 'field' queries the colour decoder at each texel's surface point;
     'photometric' projects the input frames with the estimated poses (view angle and distance
@@ -434,7 +393,7 @@ class TextureConfig:
 
 
 @dataclass(frozen=True)
-class Config:
+class Config(Checked):
     seed: int = 0
     """One seed drives every random choice."""
     device: Annotated[str, Pattern(r"cpu|cuda(:[0-9]+)?", "cpu, cuda, cuda:N")] = "cpu"
@@ -456,65 +415,24 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-def _coerce(value: Any, tp: Any, where: str) -> Any:
-    """``value`` checked against the field type ``tp`` (plain, ``Literal`` or ``Annotated`` with a
-    :class:`Range`), ints widened to float where a float is expected; ConfigError otherwise."""
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        if value not in tp.__args__:
-            allowed = ", ".join(str(a) for a in tp.__args__)
-            raise ConfigError(f"{where}: must be one of {allowed}; got {value!r}")
-        return value
-    if origin is Annotated:
-        value = _coerce(value, tp.__origin__, where)
-        for rng in (m for m in tp.__metadata__ if isinstance(m, (Range, Pattern))):
-            if not rng.allows(value):
-                raise ConfigError(f"{where}: must be {rng.describe()}; got {value!r}")
-        return value
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
-        return _build(tp, value, where)
-    return _scalar(value, tp, where)
-
-
-# the Python types a YAML value of a plain field's type may have (bool is never a number)
-_SCALARS: dict[Any, tuple[type, ...]] = {float: (int, float), int: (int,), bool: (bool,),
-                                         str: (str,)}
-
-
-def _scalar(value: Any, tp: Any, where: str) -> Any:
-    """``value`` as a plain field of type ``tp``, ints widened to float; ConfigError otherwise."""
-    if not _is_scalar(value, tp):
-        raise ConfigError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
-    return float(value) if tp is float else value
-
-
-def _is_scalar(value: object, tp: Any) -> bool:
-    accepted = _SCALARS.get(tp, ())
-    return isinstance(value, accepted) and (tp is bool or not isinstance(value, bool))
-
-
-def _build(cls: type, data: dict, where: str = "") -> Any:
-    hints = typing.get_type_hints(cls, include_extras=True)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        key = f"{where}.{unknown[0]}" if where else unknown[0]
-        raise ConfigError(f"unknown config key '{key}'")
-    kwargs = {}
-    for name, value in data.items():
-        key = f"{where}.{name}" if where else name
-        kwargs[name] = _coerce(value, hints[name], key)
-    return cls(**kwargs)
+# Keys that were renamed: an old key in a recipe, --set or batch file names its new spelling.
+RENAMED = {
+    "mapping.holdout_every": "mapping.heldout_every",
+    "mapping.optimize_poses": "mapping.optimise_poses",
+    "refine.optimize_poses": "refine.optimise_poses",
+    **{f"{s}.lr_{k}": f"{s}.lr.{k}" for s in ("mapping", "refine")
+       for k in ("embed", "plane", "decoder", "pose")},
+    **{f"{s}.checkpoint_every": f"{s}.checkpoint.every" for s in ("slam", "refine")},
+    **{f"{s}.keep_checkpoints": f"{s}.checkpoint.keep" for s in ("slam", "refine")},
+}
 
 
 def from_dict(data: dict, cls: type = Config) -> Any:
     """Build a Config (or another config dataclass ``cls``) from nested plain data; missing keys
     take the defaults."""
-    return _build(cls, data or {})
+    return build(cls, data or {}, RENAMED)
 
 
 def to_dict(cfg: Any) -> dict:
     """Nested plain-data form of a config (inverse of :func:`from_dict`)."""
-    return dataclasses.asdict(cfg)
+    return asdict(cfg)

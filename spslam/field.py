@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .config import Config, MappingConfig
+from .config import Config, LearningRates
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .triplane import Triplane
 from .volume import (
@@ -200,16 +200,17 @@ class SceneField(nn.Module):
             remap = self.triplane.ensure_covers(bmin - m, bmax + m)
         return IntegrateStats(int(finite.sum()), n_enc, n_new, remap)
 
-    def param_groups(self, cfg: MappingConfig | None = None) -> list[dict]:
-        """Optimiser parameter groups: embeddings, planes, decoders, with the mapping learning
-        rates. The volume and plane parameters are replaced when they grow: rebuild the
-        optimiser (or swap the tensors in its groups) after an :meth:`integrate` that grew them."""
-        cfg = self.cfg.mapping if cfg is None else cfg
+    def param_groups(self, lr: LearningRates | None = None) -> list[dict]:
+        """Optimiser parameter groups: embeddings, planes, decoders, with the learning rates
+        ``lr`` (default: mapping's). The volume and plane parameters are replaced when they grow:
+        rebuild the optimiser (or swap the tensors in its groups) after an :meth:`integrate` that
+        grew them."""
+        lr = self.cfg.mapping.lr if lr is None else lr
         decoders = list(self.geo_decoder.parameters()) + list(self.color_decoder.parameters())
         return [
-            {"name": "embeddings", "params": [self.volume.embeddings], "lr": cfg.lr_embed},
-            {"name": "planes", "params": [self.triplane.features], "lr": cfg.lr_plane},
-            {"name": "decoders", "params": decoders, "lr": cfg.lr_decoder},
+            {"name": "embeddings", "params": [self.volume.embeddings], "lr": lr.embed},
+            {"name": "planes", "params": [self.triplane.features], "lr": lr.plane},
+            {"name": "decoders", "params": decoders, "lr": lr.decoder},
         ]
 
     @property

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from spslam.config import Config
+from spslam.config import Config, LearningRates
 from spslam.geometry import pixel_rays
 from spslam.losses import total_loss
 from spslam.pixeldb import PixelDB
@@ -49,14 +49,13 @@ class JointOptimisation:
         poses: (N, 7) all frames' poses; rows ``frame_ids`` are the starting poses.
         frame_ids: (F,) int64 frame ids, all present in ``pixeldb``.
         K: (3, 3) intrinsics; cfg: the config (render, loss, volume.truncation).
-        pixels: rays per iteration; lrs: any object with ``lr_embed``, ``lr_plane``,
-            ``lr_decoder`` and ``lr_pose`` (:class:`MappingConfig`, :class:`RefineConfig`).
+        pixels: rays per iteration; lr: the learning rates (``mapping.lr``, ``refine.lr``).
         optimise_poses: False keeps the poses fixed and optimises the field only.
         anchor_first: keep frame 0's pose fixed.
     """
 
     def __init__(self, field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor,
-                 cfg: Config, pixels: int, lrs, optimise_poses: bool = True,
+                 cfg: Config, pixels: int, lr: LearningRates, optimise_poses: bool = True,
                  anchor_first: bool = True):
         self.field, self.pixeldb, self.K, self.cfg = field, pixeldb, K, cfg
         self.frame_ids = frame_ids.to(torch.int64).cpu()
@@ -66,9 +65,9 @@ class JointOptimisation:
             self.pose_param = poses[self.frame_ids[self.movable]].detach().clone()
             self.pose_param.requires_grad_(True)
         self.fixed = poses[self.frame_ids].detach()
-        groups = field.param_groups(lrs)
+        groups = field.param_groups(lr)
         if self.pose_param is not None:
-            groups.append({"name": "poses", "params": [self.pose_param], "lr": lrs.lr_pose})
+            groups.append({"name": "poses", "params": [self.pose_param], "lr": lr.pose})
         # fused: one kernel per step instead of a dozen passes over ~10M parameters (measured on
         # 2 CPU cores with a 300-frame map: 35 ms -> 7 ms per step); CPU and CUDA both have it
         self.optimizer = torch.optim.Adam(groups, fused=True)
@@ -148,7 +147,7 @@ def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tenso
     """
     iters = cfg.mapping.iters if iters is None else iters
     joint = JointOptimisation(field, poses, frame_ids, pixeldb, K, cfg, cfg.mapping.pixels,
-                              cfg.mapping, optimise_poses)
+                              cfg.mapping.lr, optimise_poses)
     losses = []
     for _ in range(iters):
         loss = joint.iteration(gen, timers)

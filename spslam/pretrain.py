@@ -22,11 +22,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Literal
 
 import torch
 from torch import Tensor
 
+from .checked import Checked, Fraction, NonNeg, NonNegInt, Pos, PosInt
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .field import geometry_decoder, point_features
 from .shapes import (
@@ -44,60 +45,60 @@ __all__ = ["PretrainConfig", "PretrainResult", "View", "make_view", "pretrain"]
 
 
 @dataclass(frozen=True)
-class PretrainConfig:
-    seed: int = 0
+class PretrainConfig(Checked):
+    seed: NonNegInt = 0
     """One seed drives the shapes, views, queries and inits."""
-    threads: int = 1
+    threads: PosInt = 1
     """torch intra-op threads (fixed, for reproducible numbers; 1 is as fast as 2 for these small
     matrices on a busy 2-core machine)."""
-    steps: int = 1200
+    steps: NonNegInt = 1200
     """Optimiser steps."""
-    views_per_step: int = 4
+    views_per_step: PosInt = 4
     """Depth views (one random shape each) per step."""
-    width: int = 64
+    width: PosInt = 64
     """Width of a view in pixels: a crop of a Kinect-like 640x480 image, so the point density is
     the SLAM pass's."""
-    height: int = 48
+    height: PosInt = 48
     """Height of a view in pixels."""
-    focal: float = 525.0
+    focal: Pos = 525.0
     """Focal length of the views in pixels (Kinect-like)."""
-    depth_min: float = 0.5
+    depth_min: Pos = 0.5
     """Nearest camera distance to the viewed surface point, metres."""
-    depth_max: float = 2.5
+    depth_max: Pos = 2.5
     """Farthest camera distance to the viewed surface point, metres."""
-    noisy_fraction: float = 0.5
+    noisy_fraction: Fraction = 0.5
     """Fraction of the views with Kinect-like depth noise."""
-    queries_per_voxel: int = 8
+    queries_per_voxel: PosInt = 8
     """SDF query points drawn uniformly in every voxel that holds a point."""
-    voxel_size: float = 0.04
+    voxel_size: Pos = 0.04
     """Voxel edge, metres (the SLAM volume's)."""
-    truncation: float = 0.08
+    truncation: Pos = 0.08
     """SDF truncation, metres (the SLAM volume's); targets are sdf / truncation in [-1, 1]."""
-    normal_radius_px: int = 2
+    normal_radius_px: PosInt = 2
     """Finite-difference radius of the normals (the SLAM pass's)."""
-    full_weight_points: int = 32
+    full_weight_points: PosInt = 32
     """Corner weight normaliser, as the SLAM pass's (the weights are not used by the loss)."""
-    hidden: int = 64
+    hidden: PosInt = 64
     """Hidden width of the encoder (6 -> 64 -> 64 -> 64 -> 8)."""
-    embed_dim: int = 8
+    embed_dim: PosInt = 8
     """Code dimension."""
-    decoder_hidden: int = 32
+    decoder_hidden: PosInt = 32
     """Hidden width of the auxiliary decoder (the scene field's geometry decoder's)."""
-    decoder_layers: int = 2
+    decoder_layers: PosInt = 2
     """Hidden layers of the auxiliary decoder (the geometry decoder's)."""
-    point_input: str = "none"
+    point_input: Literal["none", "world", "periodic"] = "none"
     """The decoder's point input beside the code (``decoder.point_input`` of the scan recipe
     that the decoder is to initialise)."""
-    lr: float = 1e-3
+    lr: Pos = 1e-3
     """Adam learning rate (encoder and decoder) at the first step."""
-    lr_final: float = 0.1
+    lr_final: Fraction = 0.1
     """The rate falls along a cosine to this fraction of ``lr`` at the last step, so the final
     weights settle instead of stopping at a random point of constant-rate noise."""
-    code_reg: float = 0.001
+    code_reg: NonNeg = 0.001
     """Weight of the mean code norm in the loss."""
-    val_views: int = 64
+    val_views: PosInt = 64
     """Fixed validation views (drawn from seed + 1)."""
-    val_every: int = 50
+    val_every: PosInt = 50
     """Validate every this many steps (and after the last)."""
 
 

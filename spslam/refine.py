@@ -5,7 +5,7 @@ The refinement runs ``cfg.refine.iters`` joint iterations
 (:class:`spslam.mapping.JointOptimisation`, the mapping step's own code) over *all* frames of the
 pixel database: each iteration draws ``refine.pixels / N`` stored pixels of every one of the N
 frames, so no frame is forgotten. One
-Adam optimiser lives through all iterations; its learning rates (``refine.lr_*``) fall linearly to
+Adam optimiser lives through all iterations; its learning rates (``refine.lr``) fall linearly to
 ``refine.lr_final`` of their value at the last iteration, a function of the iteration index only.
 Frame 0's pose moves too unless ``refine.anchor_first`` (the map anchors the world frame).
 
@@ -33,8 +33,7 @@ from spslam.render import render_rays
 
 __all__ = ["Refinement", "frame_losses"]
 
-_BASE_LR = {"embeddings": "lr_embed", "planes": "lr_plane", "decoders": "lr_decoder",
-            "poses": "lr_pose"}
+_BASE_LR = {"embeddings": "embed", "planes": "plane", "decoders": "decoder", "poses": "pose"}
 
 
 def _check_frames(poses: Tensor, pixeldb: PixelDB) -> Tensor:
@@ -70,7 +69,7 @@ class Refinement:
             self.poses = state["poses"].to(poses)
         rc = cfg.refine
         self.joint = JointOptimisation(field, self.poses, ids, pixeldb, K.to(self.poses), cfg,
-                                       rc.pixels, rc, optimise_poses=rc.optimize_poses,
+                                       rc.pixels, rc.lr, optimise_poses=rc.optimise_poses,
                                        anchor_first=rc.anchor_first)
         if state is not None:
             self.joint.load_state_dict(state["joint"])
@@ -82,7 +81,7 @@ class Refinement:
         frac = self.iteration / max(rc.iters - 1, 1)
         scale = 1.0 - (1.0 - rc.lr_final) * min(frac, 1.0)
         for group in self.joint.optimizer.param_groups:
-            group["lr"] = getattr(rc, _BASE_LR[group["name"]]) * scale
+            group["lr"] = getattr(rc.lr, _BASE_LR[group["name"]]) * scale
 
     def run(self, on_iteration: Callable[[int], None] | None = None, until: int | None = None
             ) -> list[float]:

@@ -72,9 +72,6 @@ class SpSlam:
         self.width, self.height = width, height
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.field = SceneField(cfg, self.device)
-        if cfg.encoder.init not in ("encoder", "normal"):
-            raise ValueError(f"encoder.init must be 'encoder' or 'normal', got "
-                             f"'{cfg.encoder.init}'")
         self.encoder = load_encoder(cfg.encoder.weights, cfg.seed, self.device, cfg.encoder.hidden,
                                     cfg.volume.embed_dim)
         if cfg.encoder.init == "encoder" and cfg.encoder.init_decoder \
@@ -161,8 +158,8 @@ class SpSlam:
         return stats
 
     def held_out(self, k: int) -> bool:
-        """Whether frame k is held out of the map (``mapping.holdout_every``)."""
-        every = self.cfg.mapping.holdout_every
+        """Whether frame k is held out of the map (``mapping.heldout_every``)."""
+        every = self.cfg.mapping.heldout_every
         return every > 0 and (k + 1) % every == 0
 
     def _track(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None):
@@ -212,12 +209,12 @@ class SpSlam:
                                        mc, self.gen)
             else:
                 ids = select_frames(k, covis, mc, self.gen)
-            if mc.holdout_every > 0 or self.skipped:
+            if mc.heldout_every > 0 or self.skipped:
                 ids = ids[[not self.held_out(int(i)) and int(i) not in self.skipped for i in ids]]
         iters = mc.iters_first if k == 0 else mc.iters
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
                        iters=iters,
-                       optimise_poses=self.cfg.tracking.enabled and mc.optimize_poses,
+                       optimise_poses=self.cfg.tracking.enabled and mc.optimise_poses,
                        timers=self.timers)
         return len(res.losses), (res.losses[-1] if res.losses else float("nan"))
 

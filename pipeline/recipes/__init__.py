@@ -16,7 +16,8 @@ from pathlib import Path
 import yaml
 
 from pipeline.errors import RecipeError
-from spslam.config import Config, ConfigError, from_dict, to_dict
+from spslam.checked import ConfigError
+from spslam.config import Config, from_dict, to_dict
 
 RECIPES_DIR = Path(__file__).resolve().parent
 """The shipped recipes: this package's folder."""

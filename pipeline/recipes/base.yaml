@@ -8,7 +8,7 @@ volume:
   voxel_size: 0.04
   truncation: 0.08
   embed_dim: 8
-  fusion: false             # the paper fuses (true); off tracked better here, see spslam/config.py
+  fusion: false             # the paper fuses (true); off tracked better here (README)
   fusion_mode: residual     # with fusion on: the average updates the encoded prior
 encoder:
   hidden: 64
@@ -48,7 +48,8 @@ mapping:
   n_covisible: 90
   n_random: 90
   covis_threshold: 0.10
-  lr_embed: 0.004
-  lr_plane: 0.004
-  lr_decoder: 0.001
-  lr_pose: 0.001
+  lr:
+    embed: 0.004
+    plane: 0.004
+    decoder: 0.001
+    pose: 0.001

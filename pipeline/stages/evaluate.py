@@ -327,7 +327,7 @@ def _rendering(held: list, traj: Path, field, cfg: Config, info) -> dict | None:
             "per_frame": per_frame,
             "protocol": {"heldout": f"frames with (index + 1) % {cfg.eval.heldout_every} == 0",
                          "heldout_excluded_from_mapping":
-                             cfg.mapping.holdout_every == cfg.eval.heldout_every,
+                             cfg.mapping.heldout_every == cfg.eval.heldout_every,
                          "pose": "estimated", "pixel_stride": cfg.eval.render_stride,
                          "samples": "depth-guided, bin midpoints (deterministic)",
                          "aggregate": "pixel-weighted mean depth L1; PSNR of the pooled MSE",

@@ -10,7 +10,7 @@ Outputs (``WS/refine/``):
 - ``provenance.json``.
 
 With ``refine.iters`` 0 the slam stage's trajectory and model are copied unchanged. Every
-``refine.checkpoint_every`` iterations the whole state is saved atomically under
+``refine.checkpoint.every`` iterations the whole state is saved atomically under
 ``WS/checkpoints/refine/<key>/``; a rerun after a crash resumes from the newest complete one and,
 on the CPU with deterministic settings, gives the same numbers as an uninterrupted run.
 """
@@ -61,15 +61,6 @@ def stage_config(cfg: Config) -> dict:
     return {**config_sections(cfg, REFINE_SECTIONS), "torch": torch_cfg}
 
 
-def _check(cfg: Config) -> None:
-    """One-line errors for refine settings out of range (before anything runs)."""
-    r = cfg.refine
-    if not (r.iters >= 0 and r.pixels >= 1 and r.eval_pixels >= 1 and r.checkpoint_every >= 1
-            and 0.0 <= r.lr_final <= 1.0):
-        raise StageError("refine: iters >= 0, pixels, eval_pixels, checkpoint_every >= 1 and "
-                         f"0 <= lr_final <= 1 are required; got {r}")
-
-
 def _refine(refiner: Refinement, cfg: Config, ckpt_dir: Path, log: Callable) -> list[float]:
     rc = cfg.refine
     with progress_bar(rc.iters, "refine", "it") as bar:
@@ -77,9 +68,9 @@ def _refine(refiner: Refinement, cfg: Config, ckpt_dir: Path, log: Callable) -> 
 
         def after(i: int) -> None:
             bar.update(1)
-            if i % rc.checkpoint_every == 0 and i < rc.iters:
+            if i % rc.checkpoint.every == 0 and i < rc.iters:
                 save_checkpoint(ckpt_dir, i, {"refine": refiner.state_dict()},
-                                keep=rc.keep_checkpoints)
+                                keep=rc.checkpoint.keep)
             if i % max(rc.iters // 10, 1) == 0:
                 log(f"refine: iteration {i}/{rc.iters}, loss {refiner.losses[-1]:.5f}")
 
@@ -151,7 +142,6 @@ def _refine_state(state: dict) -> dict:
 def run(ws: Workspace, cfg: Config, force: bool = False,
         log: Callable[[str], None] = print) -> RefineResult:
     """Refine the slam stage's poses and model jointly over all frames."""
-    _check(cfg)
     slam = ws.require_done("slam")["outputs"]
     ingest = ws.require_done("ingest")["outputs"]
     sn = ARTIFACTS["slam"]

@@ -1,7 +1,7 @@
 """Stage ``slam``: ``WS/ingest/scan.mcap`` -> trajectory, scene model, pixel database, per-frame
 stats and an MCAP of the estimated poses.
 
-Every ``slam.checkpoint_every`` frames the whole SLAM state is saved atomically under
+Every ``slam.checkpoint.every`` frames the whole SLAM state is saved atomically under
 ``WS/checkpoints/slam/<key>/``; a rerun after a crash resumes from the newest complete checkpoint
 (a damaged one is skipped with a warning). Checkpoints are keyed by the stage key, so a changed
 config or input never resumes from a stale state.
@@ -84,7 +84,7 @@ def _resume(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
 def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
               ) -> tuple[SpSlam, list]:
     slam, start, timestamps = _resume(reader, cfg, ckpt_dir, log)
-    every = max(cfg.slam.checkpoint_every, 1)
+    every = cfg.slam.checkpoint.every
     with progress_bar(len(reader), "slam", "frame") as bar:
         bar.update(start)
         for frame in reader.iter_frames(start):
@@ -100,7 +100,7 @@ def _run_loop(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
                 with slam.timers.section("checkpoint_io"):
                     save_checkpoint(ckpt_dir, done, {"slam": slam.state_dict(),
                                                      "timestamps": timestamps},
-                                    keep=cfg.slam.keep_checkpoints)
+                                    keep=cfg.slam.checkpoint.keep)
     return slam, timestamps
 
 

@@ -28,7 +28,7 @@ from pipeline.mcap_io import METADATA_NAME, ScanReader, ScanWriter
 from tests.helpers import assert_one_line_error, run_cli
 
 FAST = ["mapping.iters_first=10", "mapping.iters=2", "tracking.iters=2", "tracking.pixels=64",
-        "mapping.pixels=128", "pixeldb.per_frame=200", "slam.checkpoint_every=100",
+        "mapping.pixels=128", "pixeldb.per_frame=200", "slam.checkpoint.every=100",
         "refine.iters=2", "refine.pixels=128", "refine.eval_pixels=32"]
 FAST_SETS = [a for s in FAST for a in ("--set", s)]
 
@@ -232,15 +232,15 @@ BAD_SETS = {
     "slam": ["volume.voxel_size=-0.04", "volume.voxel_size=0", "volume.truncation=0",
              "tracking.pixels=0", "tracking.iters=-3", "mapping.every=0", "mapping.pixels=0",
              "pixeldb.per_frame=0", "decoder.point_input=bogus", "device=tpu",
-             "render.n_uniform=0", "slam.checkpoint_every=-5", "slam.threads=-2",
+             "render.n_uniform=0", "slam.checkpoint.every=-5", "slam.threads=-2",
              "volume.fusion_mode=blend", "encoder.init=zeros", "mapping.strategy=best",
-             "mapping.holdout_every=1", "mapping.covis_threshold=2", "tracking.iters=many",
+             "mapping.heldout_every=1", "mapping.covis_threshold=2", "tracking.iters=many",
              "tracking.iterz=3", "slam.min_depth_fraction=1.5", "encoder.pixel_stride=0",
              "volume.max_depth=0", "triplane.cell=-1", "loss.sdf=-1", "decoder.layers=0"],
     "ingest": ["ingest.compression=bogus", "ingest.format=kinect", "ingest.max_time_diff=-1",
                "ingest.end=-7"],
     "refine": ["refine.iters=-1", "refine.pixels=0", "refine.lr_final=-1",
-               "refine.checkpoint_every=0"],
+               "refine.checkpoint.every=0"],
     "mesh": ["mesh.step=0", "mesh.block_voxels=0", "mesh.decimate_to=-1", "mesh.cull=nope"],
     "texture": ["texture.size=8", "texture.mode=paint", "texture.min_cos=3", "texture.chunk=0"],
     "eval": ["eval.threshold=-1", "eval.recon_points=0", "eval.render_stride=0",

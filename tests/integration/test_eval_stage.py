@@ -137,7 +137,7 @@ def test_workspace_mode(tmp_path):
     assert [f["frame"] for f in rend["per_frame"]] == [2, 5]
     # a barely trained field (FAST settings): finite numbers, not good ones
     assert 0 < rend["depth_l1_cm"] < 100 and 0 < rend["psnr_db"] < 60 and rend["frames"] == 2
-    assert rend["protocol"]["heldout_excluded_from_mapping"] is False  # mapping.holdout_every 0
+    assert rend["protocol"]["heldout_excluded_from_mapping"] is False  # mapping.heldout_every 0
     html = (out / ARTIFACTS["eval"]["report_html"]).read_text()
     srcs = _srcs(html)
     assert len(srcs) == 3 and all(s.startswith("data:image/png;base64,") for s in srcs)

@@ -17,7 +17,7 @@ from tests.helpers import tiny_scene
 
 # small, but enough mapping for the decoders to learn a zero crossing
 FAST = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",
-        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint_every=100"]
+        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint.every=100"]
 
 def _slammed(tmp_path, frames=6, width=64, height=48, sets=FAST):
     scene = tiny_scene(tmp_path, frames=frames, width=width, height=height)

@@ -13,8 +13,8 @@ from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_s
 
 # small, but enough mapping for the decoders to learn a zero crossing (the mesh stage needs one)
 SLAM = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",
-        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint_every=100"]
-REFINE = ["refine.pixels=256", "refine.eval_pixels=64", "refine.checkpoint_every=3"]
+        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint.every=100"]
+REFINE = ["refine.pixels=256", "refine.eval_pixels=64", "refine.checkpoint.every=3"]
 
 
 def _sets(values):

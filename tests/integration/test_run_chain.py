@@ -7,7 +7,7 @@ from pipeline.runner import stage_range
 from tests.helpers import run_cli, tiny_scene
 
 FAST = ["mapping.iters_first=30", "mapping.iters=4", "tracking.iters=2", "tracking.pixels=128",
-        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint_every=100",
+        "mapping.pixels=256", "pixeldb.per_frame=500", "slam.checkpoint.every=100",
         "refine.iters=4", "refine.pixels=256", "refine.eval_pixels=64", "texture.size=256",
         "texture.max_faces=2000"]
 

@@ -13,7 +13,7 @@ from tests.helpers import assert_one_line_error, copy_sources, kill_cli_after, r
 
 FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
         "--set", "tracking.pixels=128", "--set", "mapping.pixels=256",
-        "--set", "pixeldb.per_frame=500", "--set", "slam.checkpoint_every=2"]
+        "--set", "pixeldb.per_frame=500", "--set", "slam.checkpoint.every=2"]
 
 
 def _ingested(tmp_path, capsys, name="ws", frames=8):

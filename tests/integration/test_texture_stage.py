@@ -14,7 +14,7 @@ from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_s
 # mapping-only (ground-truth poses) and enough first-frame mapping for a surface that faces the
 # cameras where they saw it, so that the photometric mode has something to see
 SLAM = ["mapping.iters_first=100", "mapping.iters=4", "tracking.enabled=false",
-        "mapping.pixels=512", "pixeldb.per_frame=500", "slam.checkpoint_every=100"]
+        "mapping.pixels=512", "pixeldb.per_frame=500", "slam.checkpoint.every=100"]
 SIZE = ["--size", "256", "--set", "texture.max_faces=4000", "--set", "texture.padding=1"]
 OUTPUTS = ("mesh_textured.glb", "mesh_textured.obj", "mesh_textured.mtl", "texture.png",
            "texture_stats.json", "preview.png")

@@ -21,7 +21,7 @@ from pathlib import Path
 from tests.conftest import REPO
 
 TINY = ["mapping.iters_first=10", "mapping.iters=2", "tracking.iters=2", "tracking.pixels=64",
-        "mapping.pixels=128", "pixeldb.per_frame=300", "slam.checkpoint_every=100",
+        "mapping.pixels=128", "pixeldb.per_frame=300", "slam.checkpoint.every=100",
         "refine.iters=2", "refine.pixels=128", "refine.eval_pixels=32", "texture.size=128",
         "texture.max_faces=1000"]
 

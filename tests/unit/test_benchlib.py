@@ -45,5 +45,5 @@ def test_result_file_keeps_the_dots_of_the_tag(tmp_path):
 def test_result_tag_names_every_option():
     assert result_tag(False, [], [], []) == ""
     assert result_tag(True, ["clean"], [0, 1], []) == "-quick-clean-seeds0_1"
-    assert (result_tag(False, ["clean", "noisy"], [], ["mapping.lr_pose=0.0005", "a.b=x/y"])
-            == "-clean-noisy-mapping.lr_pose0.0005-a.bxy")
+    assert (result_tag(False, ["clean", "noisy"], [], ["mapping.lr.pose=0.0005", "a.b=x/y"])
+            == "-clean-noisy-mapping.lr.pose0.0005-a.bxy")

@@ -23,7 +23,7 @@ def _iteration(slammed, groups: int, prebuild: bool = True, threads: int | None 
     n = slam.num_frames
     ids = select_frames(n - 1, slam.covisibility(n - 1).cpu(), cfg.mapping, slam.gen)
     joint = JointOptimisation(slam.field, slam.poses, ids, slam.pixeldb, K, cfg,
-                              cfg.mapping.pixels, cfg.mapping)
+                              cfg.mapping.pixels, cfg.mapping.lr)
     old = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)

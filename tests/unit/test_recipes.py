@@ -1,8 +1,19 @@
+import dataclasses
+
 import pytest
 
 from pipeline.errors import RecipeError
 from pipeline.recipes import RECIPES_DIR, dump_config, load_recipe, load_saved, parse_overrides
-from spslam.config import Config
+from spslam.checked import ConfigError
+from spslam.config import (
+    RENAMED,
+    CheckpointConfig,
+    Config,
+    LearningRates,
+    MeshConfig,
+    VolumeConfig,
+    to_dict,
+)
 
 
 def test_base_is_the_paper_defaults():
@@ -76,7 +87,9 @@ def test_saved_config_round_trip_is_exact(tmp_path, name):
     ("volume.voxel_size=0", "volume.voxel_size: must be > 0"),
     ("tracking.iters=-3", "tracking.iters: must be >= 0"),
     ("mapping.pixels=0", "mapping.pixels: must be >= 1"),
-    ("mapping.holdout_every=1", "mapping.holdout_every: must be >= 0 and not 1"),
+    ("mapping.heldout_every=1", "mapping.heldout_every: must be >= 0 and not 1"),
+    ("refine.lr_final=1.5", "refine.lr_final: must be in [0, 1]"),
+    ("slam.checkpoint.every=0", "slam.checkpoint.every: must be >= 1"),
     ("texture.min_cos=2", "texture.min_cos: must be in [-1, 1]"),
     ("ingest.end=-2", "ingest.end: must be >= -1"),
     ("device=tpu", "device: must be one of cpu, cuda, cuda:N; got 'tpu'"),
@@ -86,6 +99,46 @@ def test_out_of_range_and_unknown_choices_name_the_key_and_the_allowed(item, nee
     with pytest.raises(RecipeError) as e:
         load_recipe("base", [item])
     assert needle in str(e.value)
+
+
+@pytest.mark.parametrize("old, new", sorted(RENAMED.items()))
+def test_a_renamed_key_is_an_error_naming_the_new_one(old, new, tmp_path):
+    with pytest.raises(RecipeError) as e:
+        load_recipe("base", [f"{old}=1"])
+    assert f"config key '{old}' is now '{new}'" in str(e.value)
+    assert "\n" not in str(e.value)
+    section, key = old.split(".")
+    path = tmp_path / "old.yaml"
+    path.write_text(f"inherit: base\n{section}:\n  {key}: 1\n")
+    with pytest.raises(RecipeError, match=f"is now '{new}'"):
+        load_recipe(str(path))
+    value = to_dict(Config())  # the new key exists, with the old one's default
+    for part in new.split("."):
+        value = value[part]
+    assert load_recipe("base", [f"{new}={str(value).lower()}"]) == load_recipe("base")
+
+
+def test_shared_sections_keep_their_own_defaults():
+    cfg = Config()
+    assert cfg.mapping.lr == LearningRates() and cfg.refine.lr == LearningRates(pose=0.0005)
+    assert cfg.slam.checkpoint == cfg.refine.checkpoint == CheckpointConfig()
+    cfg = load_recipe("base", ["refine.lr.pose=0.002", "slam.checkpoint.keep=5"])
+    assert cfg.refine.lr.pose == 0.002 and cfg.mapping.lr.pose == 0.001
+    assert cfg.slam.checkpoint.keep == 5 and cfg.refine.checkpoint.keep == 2
+    # a partial section keeps the field's own defaults, not the sub-config class's
+    cfg = load_recipe("base", ["refine.lr.embed=0.003"])
+    assert cfg.refine.lr == LearningRates(embed=0.003, pose=0.0005)
+
+
+def test_a_config_built_directly_is_checked_too():
+    with pytest.raises(ConfigError, match="MeshConfig.cull: must be one of frustum"):
+        MeshConfig(cull="nope")
+    with pytest.raises(ConfigError, match="MappingConfig.every: must be >= 1; got 0"):
+        dataclasses.replace(Config().mapping, every=0)
+    with pytest.raises(ConfigError, match="LearningRates.pose: must be >= 0"):
+        LearningRates(pose=-1.0)
+    voxel = VolumeConfig(voxel_size=1).voxel_size  # an int on a float field is widened
+    assert isinstance(voxel, float) and voxel == 1.0
 
 
 def test_every_default_is_within_its_range():

@@ -116,7 +116,7 @@ def test_zero_iterations_and_map_only(slammed):
     ref = Refinement(slam.field, slam.poses, slam.pixeldb, K, cfg)
     assert ref.run() == []
     assert torch.allclose(ref.refined_poses(), slam.poses, atol=1e-7)
-    cfg, K, slam = _setup(slammed, ["refine.iters=2", "refine.optimize_poses=false"])
+    cfg, K, slam = _setup(slammed, ["refine.iters=2", "refine.optimise_poses=false"])
     ref = Refinement(slam.field, slam.poses, slam.pixeldb, K, cfg)
     ref.run()
     assert torch.equal(ref.refined_poses(), slam.poses)
@@ -127,9 +127,9 @@ def test_learning_rates_fall_linearly(slammed):
     ref = Refinement(slam.field, slam.poses, slam.pixeldb, K, cfg)
     seen = []
     ref.run(lambda i: seen.append({g["name"]: g["lr"] for g in ref.joint.optimizer.param_groups}))
-    assert seen[0]["poses"] == pytest.approx(cfg.refine.lr_pose)
-    assert seen[-1]["poses"] == pytest.approx(0.2 * cfg.refine.lr_pose)
-    assert seen[2]["embeddings"] == pytest.approx(0.6 * cfg.refine.lr_embed)
+    assert seen[0]["poses"] == pytest.approx(cfg.refine.lr.pose)
+    assert seen[-1]["poses"] == pytest.approx(0.2 * cfg.refine.lr.pose)
+    assert seen[2]["embeddings"] == pytest.approx(0.6 * cfg.refine.lr.embed)
 
 
 def test_poses_must_match_the_pixel_database(slammed):

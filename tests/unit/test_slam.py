@@ -135,7 +135,7 @@ def _tracked_and_final(seq, K, extra):
 @pytest.mark.parametrize("optimise", [True, False])
 def test_mapping_pose_optimisation_switch(frames, optimise):
     seq, K = frames
-    tracked, final = _tracked_and_final(seq, K, [f"mapping.optimize_poses={optimise}"])
+    tracked, final = _tracked_and_final(seq, K, [f"mapping.optimise_poses={optimise}"])
     # frame 5 is a mapping step: with the switch on, it moves the poses of frames 1..4
     assert torch.equal(final[0], tracked[0])
     assert torch.equal(final[1:5], tracked[1:5]) is not optimise
@@ -160,7 +160,7 @@ def test_tracking_computes_no_map_gradients(frames):
 
 
 def test_held_out_frames_never_enter_the_map(frames):
-    """mapping.holdout_every=3: frames 2 and 5 are tracked but store no pixels, are not fused,
+    """mapping.heldout_every=3: frames 2 and 5 are tracked but store no pixels, are not fused,
     and are never selected for mapping."""
     import spslam.slam as slam_mod
 
@@ -174,7 +174,7 @@ def test_held_out_frames_never_enter_the_map(frames):
 
     slam_mod.map_step = spy
     try:
-        slam = _run(seq, K, ["mapping.holdout_every=3"])
+        slam = _run(seq, K, ["mapping.heldout_every=3"])
     finally:
         slam_mod.map_step = real
     assert slam.num_frames == 6 and torch.isfinite(slam.poses).all()
