@@ -28,11 +28,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from benchlib import bench_main, ingested
 
+from pipeline.loaders import setup_torch
 from pipeline.mcap_io import ScanReader
-from pipeline.models import setup_torch
 from spslam.geometry import matrix_to_pose7
-from spslam.metrics import ate
 from spslam.slam import SpSlam
+from spslam.traj_metrics import ate
 
 CURVE_EVERY = 50
 

@@ -32,7 +32,7 @@ from pipeline.recipes import load_recipe
 from pipeline.runner import run_chain
 from pipeline.trajectory import read_tum
 from pipeline.workspace import Workspace
-from spslam.metrics import ate
+from spslam.traj_metrics import ate
 
 COLUMNS = [("case", "case"), ("seed", "seed"), ("frames", "frames"), ("ATE cm", "ate_rmse_cm"),
            ("ATE sd", "ate_rmse_cm_std"), ("slam ATE cm", "slam_ate_rmse_cm"),

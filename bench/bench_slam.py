@@ -28,7 +28,7 @@ from benchlib import bench_main, ingested, profile_table
 from pipeline.mcap_io import ScanReader
 from pipeline.stages import slam
 from pipeline.trajectory import read_tum
-from spslam.metrics import ate
+from spslam.traj_metrics import ate
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:

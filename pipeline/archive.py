@@ -27,7 +27,8 @@ from pipeline.archive_io import MAX_MEMBER_BYTES, name_problem, read_archive, wr
 from pipeline.code_version import code_version
 from pipeline.errors import ArchiveError, StageError
 from pipeline.provenance import package_versions
-from pipeline.workspace import STAGES, Workspace, manifest_problem, sha256_file
+from pipeline.workspace import STAGES, Workspace, manifest_problem
+from spslam.hashing import sha256_file
 
 SUMS = "SHA256SUMS"
 MANIFEST = "manifest.json"

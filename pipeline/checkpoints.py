@@ -16,7 +16,8 @@ from typing import Any, Callable
 
 import torch
 
-from pipeline.workspace import StageOutcome, Workspace, sha256_file
+from pipeline.workspace import StageOutcome, Workspace
+from spslam.hashing import sha256_file
 
 _NAME = re.compile(r"^ckpt-(\d{8})\.pt$")
 

@@ -300,7 +300,7 @@ def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, fmt, stride, first, en
 @set_opt
 def pretrain_encoder(out: Path, recipe: Path | None, sets) -> None:
     """Pretrain the point encoder on procedural shapes (seeded, deterministic on the CPU)."""
-    from pipeline.pretraining import run_pretrain
+    from pipeline.pretrain_encoder import run_pretrain
     from pipeline.recipes import load_pretrain_recipe
 
     run_pretrain(out, load_pretrain_recipe(recipe, tuple(sets)), log=click.echo)

@@ -34,6 +34,7 @@ from typing import Any, Callable, Iterator, Mapping, TypeGuard
 
 from pipeline.code_version import code_version
 from pipeline.errors import StageError, WorkspaceLockedError
+from spslam.hashing import sha256_file
 
 STAGES = ("ingest", "slam", "refine", "mesh", "texture", "eval")
 
@@ -82,15 +83,6 @@ MANIFEST_VERSION = 1
 
 _HELD: dict[tuple[str, int], int] = {}
 """(workspace root, thread) -> depth of the workspace locks this process holds."""
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def sha256_json(data: Any) -> str:

@@ -26,10 +26,11 @@ import torch
 from torch import Tensor, nn
 
 from .geometry import depth_to_camera_points, normals_from_depth, pose_to_rt
+from .hashing import sha256_file
 from .volume import CORNER_OFFSETS, pack_coords, point_voxels
 
 __all__ = ["PointEncoder", "EncoderWeightsError", "frame_points", "corner_pairs", "encode_frame",
-           "load_encoder", "save_encoder", "sidecar", "file_sha256", "seeded_init_",
+           "load_encoder", "save_encoder", "sidecar", "seeded_init_",
            "SHIPPED_WEIGHTS", "load_prior_decoder"]
 
 SHIPPED_WEIGHTS = Path(__file__).parent / "weights" / "point_encoder.pt"
@@ -167,11 +168,6 @@ def encode_frame(points: Tensor, normals: Tensor, voxel_size: float, encoder: Po
 
 
 # ----------------------------------------------------------------------------- weights files
-def file_sha256(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def sidecar(path: str | Path) -> Path:
     """The JSON record beside a weights file: ``point_encoder.pt`` -> ``point_encoder.json``."""
     return Path(path).with_suffix(".json")
@@ -211,7 +207,7 @@ def _check_hash(path: Path, required: bool) -> None:
         expected = json.loads(side.read_text())["sha256"]
     except (OSError, ValueError, KeyError, TypeError):
         raise EncoderWeightsError(side, "unreadable hash record (no 'sha256' entry)") from None
-    actual = file_sha256(path)
+    actual = sha256_file(path)
     if actual != expected:
         raise EncoderWeightsError(path, f"sha256 {actual[:12]}... does not match "
                                         f"{side.name} ({str(expected)[:12]}...)")

@@ -224,34 +224,6 @@ def numbered_frames(
 # --------------------------------------------------------------------------- timestamps
 
 
-def associate(
-    first: Sequence[float], second: Sequence[float], max_diff: float
-) -> list[tuple[int, int]]:
-    """One-to-one association of two timestamp lists, greedy by smallest difference (as TUM's
-    ``associate.py``): pairs ``(i, j)`` with ``|first[i] - second[j]| <= max_diff``, sorted by i."""
-    a = np.asarray(first, dtype=np.float64)
-    b = np.asarray(second, dtype=np.float64)
-    order = np.argsort(b, kind="stable")
-    b_sorted = b[order]
-    lo = np.searchsorted(b_sorted, a - max_diff, side="left")
-    hi = np.searchsorted(b_sorted, a + max_diff, side="right")
-    candidates = [
-        (abs(a[i] - b_sorted[k]), i, int(order[k]))
-        for i in range(len(a))
-        for k in range(lo[i], hi[i])
-    ]
-    candidates.sort()
-    used_a: set[int] = set()
-    used_b: set[int] = set()
-    pairs = []
-    for _, i, j in candidates:
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            pairs.append((i, j))
-    return sorted(pairs)
-
-
 def nearest_index(times: np.ndarray, t: float, max_diff: float) -> int | None:
     """Index of the value of sorted ``times`` nearest to ``t``, or None if none is within
     max_diff."""

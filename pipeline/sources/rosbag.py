@@ -26,6 +26,7 @@ import numpy as np
 from pipeline.errors import InputError
 from pipeline.sources import common
 from pipeline.sources.base import Intrinsics, SourceFrame, SourceSequence
+from spslam.traj_metrics import associate
 
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -270,7 +271,8 @@ def open(
         ctopic, dtopic, intr, color_t, depth_t = _scan(reader, bag, color_topic, depth_topic)
     if not color_t or not depth_t:
         raise InputError(bag, "empty sequence: no colour or no depth images")
-    pairs = sorted(common.associate(depth_t, color_t, max_time_diff), key=lambda p: color_t[p[1]])
+    d_idx, c_idx = associate(depth_t, color_t, max_time_diff)  # in colour time order
+    pairs = list(zip(d_idx.tolist(), c_idx.tolist(), strict=True))
     if not pairs:
         raise InputError(
             bag,

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.errors import InputError
 from pipeline.sources import common
 from pipeline.sources.base import Intrinsics, SourceFrame, SourceSequence
+from spslam.traj_metrics import associate
 
 DEPTH_SCALE = 5000.0
 FREIBURG = {
@@ -120,12 +121,12 @@ def open(
     depth_t, depth_p = read_list(depth_list)
     if not rgb_t or not depth_t:
         raise InputError(rgb_list if not rgb_t else depth_list, "empty sequence: lists no images")
-    pairs = common.associate(depth_t, rgb_t, max_time_diff)
+    d_idx, r_idx = associate(depth_t, rgb_t, max_time_diff)  # in rgb time order
+    pairs = list(zip(d_idx.tolist(), r_idx.tolist(), strict=True))
     if not pairs:
         raise InputError(
             depth_list, f"no depth timestamp within {max_time_diff} s of any rgb timestamp"
         )
-    pairs.sort(key=lambda p: rgb_t[p[1]])
     files = [rgb_list, depth_list] + ([intr_file] if intr_file else [])
     gt_path = root / "groundtruth.txt"
     gt_t, gt_poses = (np.zeros(0), np.zeros((0, 4, 4)))

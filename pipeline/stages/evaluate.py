@@ -34,16 +34,17 @@ from scipy.spatial import cKDTree
 
 from pipeline import report
 from pipeline.errors import InputError
+from pipeline.loaders import load_field, read_mesh
 from pipeline.mcap_io import DepthStream, ScanReader
-from pipeline.models import load_field, read_mesh
 from pipeline.provenance import provenance, write_provenance
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
-from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_file
+from pipeline.workspace import ARTIFACTS, Workspace, replace_dir
 from spslam.config import Config, EvalConfig, to_dict
-from spslam.metrics import associate, ate, rpe
+from spslam.hashing import sha256_file
 from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics, sample_surface
 from spslam.render_metrics import psnr, render_frame_metrics
+from spslam.traj_metrics import associate, ate, rpe
 
 SCHEMA = 1
 PLOT_POINTS = 5000  # mesh samples kept for the accuracy plot

@@ -20,8 +20,9 @@ from pipeline.provenance import provenance, write_provenance
 from pipeline.sources import open_source
 from pipeline.sources.base import SourceSequence
 from pipeline.sources.images import read_color, read_depth
-from pipeline.workspace import ARTIFACTS, Workspace, sha256_file, sha256_json
+from pipeline.workspace import ARTIFACTS, Workspace, sha256_json
 from spslam.config import Config, IngestConfig
+from spslam.hashing import sha256_file
 
 
 @dataclass(frozen=True)

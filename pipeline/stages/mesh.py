@@ -1,5 +1,5 @@
 """Stage ``mesh``: the scene model and trajectory -> a culled, cleaned, coloured mesh. They are the
-refine stage's when it is done, else the slam stage's (:func:`pipeline.models.estimate_source`).
+refine stage's when it is done, else the slam stage's (:func:`pipeline.loaders.estimate_source`).
 
 Outputs (``WS/mesh/``):
 
@@ -27,8 +27,8 @@ import torch
 import trimesh
 
 from pipeline.errors import StageError
+from pipeline.loaders import estimate_source, load_field
 from pipeline.mcap_io import DepthStream, ScanReader
-from pipeline.models import estimate_source, load_field
 from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace

@@ -29,8 +29,8 @@ import torch
 
 from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import StageError
+from pipeline.loaders import load_field, load_pixeldb, setup_torch
 from pipeline.mcap_io import ScanReader
-from pipeline.models import load_field, load_pixeldb, setup_torch
 from pipeline.progress import progress_bar
 from pipeline.provenance import config_sections, write_stage_provenance
 from pipeline.report import plot_refine_losses

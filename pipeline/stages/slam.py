@@ -21,14 +21,15 @@ import torch
 
 from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import InputError, StageError
+from pipeline.loaders import setup_torch
 from pipeline.mcap_io import ScanReader, ScanWriter
-from pipeline.models import setup_torch
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import write_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
-from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError, file_sha256
+from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError
+from spslam.hashing import sha256_file
 from spslam.slam import SpSlam
 
 SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
@@ -52,7 +53,7 @@ def stage_config(cfg: Config) -> dict:
     out = {k: full[k] for k in SLAM_SECTIONS}
     spec = cfg.encoder.weights
     path = SHIPPED_WEIGHTS if spec == "shipped" else Path(spec)
-    out["encoder_sha256"] = file_sha256(path) if spec != "random" and path.is_file() else None
+    out["encoder_sha256"] = sha256_file(path) if spec != "random" and path.is_file() else None
     return out
 
 

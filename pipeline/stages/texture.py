@@ -28,8 +28,8 @@ import trimesh
 from PIL import Image
 
 from pipeline.errors import StageError
+from pipeline.loaders import estimate_source, load_field, read_mesh
 from pipeline.mcap_io import ScanReader
-from pipeline.models import estimate_source, load_field, read_mesh
 from pipeline.provenance import config_sections, write_stage_provenance
 from pipeline.report import plot_texture_preview
 from pipeline.trajectory import read_tum

@@ -92,8 +92,8 @@ def test_mesh_f1_on_generated_scene(tmp_path):
     the GT cameras (the slam pass takes about a minute on 2 cores)."""
     from pipeline.mcap_io import ScanReader
     from pipeline.trajectory import read_tum
-    from spslam.metrics import ate
     from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
+    from spslam.traj_metrics import ate
 
     # Pinned to the seeded random encoder this threshold was set with. Measured on this scene
     # (2026-12-13): the shipped pretrained weights track it worse (ATE 1.36 vs 0.71 cm, F1 75.1 vs

@@ -122,7 +122,7 @@ def test_corrupt_newest_checkpoint_falls_back(tmp_path, capsys):
 
 def test_slam_tracks_a_tiny_generated_sequence(tmp_path, capsys):
     """Paper settings on 20 frames at 160x120: the trajectory must follow the ground truth."""
-    from spslam.metrics import ate
+    from spslam.traj_metrics import ate
 
     scene = tiny_scene(tmp_path, frames=20, width=160, height=120, name="scene-track")
     ws = tmp_path / "ws"

@@ -11,7 +11,6 @@ from spslam.encoder import (
     EncoderWeightsError,
     PointEncoder,
     encode_frame,
-    file_sha256,
     frame_points,
     load_encoder,
     load_prior_decoder,
@@ -20,6 +19,7 @@ from spslam.encoder import (
     sidecar,
 )
 from spslam.field import geometry_decoder
+from spslam.hashing import sha256_file
 from spslam.volume import CORNER_OFFSETS, pack_coords
 
 VS = 0.04
@@ -127,7 +127,7 @@ def test_load_encoder_seeded_random_and_path(tmp_path):
 
 def test_shipped_weights_load_with_their_hash():
     rec = json.loads(sidecar(SHIPPED_WEIGHTS).read_text())
-    assert rec["sha256"] == file_sha256(SHIPPED_WEIGHTS)
+    assert rec["sha256"] == sha256_file(SHIPPED_WEIGHTS)
     assert SHIPPED_WEIGHTS.stat().st_size < 1_000_000
     assert rec["architecture"] == {"hidden": 64, "embed_dim": 8, "decoder": {
         "hidden": 32, "layers": 2, "point_input": "none"}} and "seed" in rec

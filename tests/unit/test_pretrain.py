@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from pipeline.recipes import PRETRAIN_RECIPE, load_pretrain_recipe
-from spslam.encoder import PointEncoder, file_sha256, load_encoder, save_encoder, seeded_init_
+from spslam.encoder import PointEncoder, load_encoder, save_encoder, seeded_init_
 from spslam.field import geometry_decoder
+from spslam.hashing import sha256_file
 from spslam.pretrain import PretrainConfig, _step, interpolate_codes, make_view, pretrain
 from spslam.shapes import crop_intrinsics, random_shape, render_depth
 from spslam.volume import CORNER_OFFSETS, pack_coords, point_voxels
@@ -101,7 +102,7 @@ def test_same_seed_same_weights_other_seed_differs(tmp_path):
     assert not torch.equal(a.encoder.net[0].weight, c.encoder.net[0].weight)
     ha = save_encoder(tmp_path / "a.pt", a.encoder, {"seed": 0})
     hb = save_encoder(tmp_path / "sub" / "b.pt", b.encoder, {"seed": 0})
-    assert ha == hb == file_sha256(tmp_path / "a.pt")
+    assert ha == hb == sha256_file(tmp_path / "a.pt")
 
 
 def test_pretrain_recipe_is_the_default_config():
@@ -117,7 +118,7 @@ def test_cli_writes_loadable_weights_and_curves(tmp_path, capsys):
     code, stdout, err = run_cli(capsys, "pretrain-encoder", "--out", out, "--recipe", recipe)
     assert code == 0, err
     rec = json.loads((tmp_path / "enc" / "w.json").read_text())
-    assert rec["sha256"] == file_sha256(out) and rec["config"]["steps"] == 2
+    assert rec["sha256"] == sha256_file(out) and rec["config"]["steps"] == 2
     assert rec["seed"] == 0 and len(rec["val_l1"]) == 3
     assert (tmp_path / "enc" / "w_loss.png").stat().st_size > 0
     assert len(json.loads((tmp_path / "enc" / "w_loss.json").read_text())["train_loss"]) == 2

@@ -68,14 +68,6 @@ def seq_for(root: Path, w: int = W, h: int = H, color_resize: bool = False) -> S
 # ------------------------------------------------------------------------ common helpers
 
 
-def test_associate_is_one_to_one_and_greedy():
-    # 0.012 is nearer to 0.01 than 0.0 is: only (1, 0) survives; 0.5 has no partner
-    assert common.associate([0.0, 0.012, 0.5], [0.01], 0.02) == [(1, 0)]
-    assert common.associate([0.0, 1.0], [1.01, 0.005], 0.02) == [(0, 1), (1, 0)]
-    assert common.associate([0.0], [0.5], 0.02) == []
-    assert common.associate([], [], 0.02) == []
-
-
 def test_nearest_index():
     times = np.array([0.0, 0.1, 0.2])
     assert common.nearest_index(times, 0.14, 0.05) == 1

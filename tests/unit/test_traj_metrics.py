@@ -1,4 +1,4 @@
-"""Trajectory metrics: association, alignment, ATE and RPE (spslam.metrics)."""
+"""Trajectory metrics: association, alignment, ATE and RPE (spslam.traj_metrics)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from spslam.metrics import align, associate, ate, rpe
+from spslam.traj_metrics import align, associate, ate, rpe
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "tum-trajectories"
 
@@ -81,8 +81,22 @@ def test_associate_is_one_to_one_and_greedy_by_difference():
     # greedy: the pair with the smallest difference (0.01 <-> 0.015) wins over 0.01 <-> 0.0
     ie, ig = associate([0.01], [0.0, 0.015])
     assert ig.tolist() == [1]
-    # the bound is strict
-    assert len(associate([0.0], [0.02], max_diff=0.02)[0]) == 0
+    # the bound is inclusive (0.25 and 0.5 are exact in binary), and 0 matches equal stamps only
+    assert len(associate([0.25], [0.5], max_diff=0.25)[0]) == 1
+    assert len(associate([0.25], [0.5], max_diff=0.2499)[0]) == 0
+    assert associate([1.0, 2.0], [2.0, 3.0], max_diff=0.0)[0].tolist() == [1]
+
+
+def test_associate_pairs_colour_and_depth_frames_one_to_one():
+    """The readers' use: depth stamps against colour stamps, pairs in colour time order."""
+    def pairs(first, second, max_diff):
+        return list(zip(*(a.tolist() for a in associate(first, second, max_diff)), strict=True))
+
+    # 0.012 is nearer to 0.01 than 0.0 is: only (1, 0) survives; 0.5 has no partner
+    assert pairs([0.0, 0.012, 0.5], [0.01], 0.02) == [(1, 0)]
+    assert pairs([0.0, 1.0], [1.01, 0.005], 0.02) == [(0, 1), (1, 0)]
+    assert pairs([0.0], [0.5], 0.02) == []
+    assert pairs([], [], 0.02) == []
 
 
 def test_associate_unsorted_inputs_are_sorted_by_gt_time():

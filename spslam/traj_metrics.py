@@ -78,24 +78,25 @@ def _plain(value):
 
 def associate(t_est, t_gt, max_diff: float = 0.02, offset: float = 0.0
               ) -> tuple[np.ndarray, np.ndarray]:
-    """One-to-one timestamp association, greedy by the smallest time difference.
+    """One-to-one timestamp association, greedy by the smallest time difference: the one
+    association of the project (trajectories against ground truth, colour against depth frames).
 
-    The candidate pairs are all ``(i, j)`` with ``|t_est[i] + offset - t_gt[j]| < max_diff``; they
-    are taken in order of increasing difference (ties by ``t_gt`` then ``t_est``, as the TUM
+    The candidate pairs are all ``(i, j)`` with ``|t_est[i] + offset - t_gt[j]| <= max_diff``;
+    they are taken in order of increasing difference (ties by ``t_gt`` then ``t_est``, as the TUM
     ``associate.py`` does), each stamp being used at most once.
 
     Args:
-        t_est: (N,) estimated timestamps, seconds.
-        t_gt: (M,) ground-truth timestamps, seconds.
-        max_diff: strict upper bound on the time difference of a pair, seconds (> 0).
+        t_est: (N,) estimated (or first) timestamps, seconds.
+        t_gt: (M,) ground-truth (or second) timestamps, seconds.
+        max_diff: the largest time difference of a pair, seconds (>= 0; 0 matches equal stamps).
         offset: added to ``t_est`` before matching, seconds.
     Returns:
         ``(idx_est, idx_gt)``: (K,) int64 index arrays, sorted by ground-truth time.
     """
     t_est = _array(t_est, (-1,), "t_est") + float(offset)
     t_gt = _array(t_gt, (-1,), "t_gt")
-    if not max_diff > 0:
-        raise ValueError(f"max_diff must be > 0, got {max_diff}")
+    if not max_diff >= 0:
+        raise ValueError(f"max_diff must be >= 0, got {max_diff}")
     order = np.argsort(t_gt, kind="stable")
     sorted_gt = t_gt[order]
     lo = np.searchsorted(sorted_gt, t_est - max_diff, side="left")
@@ -104,7 +105,7 @@ def associate(t_est, t_gt, max_diff: float = 0.02, offset: float = 0.0
     ie = np.repeat(np.arange(len(t_est)), counts)
     ig = order[np.repeat(lo - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())]
     diff = np.abs(t_est[ie] - t_gt[ig])
-    keep = diff < max_diff
+    keep = diff <= max_diff
     ie, ig, diff = ie[keep], ig[keep], diff[keep]
     rank = np.lexsort((t_est[ie], t_gt[ig], diff))
     used_e = np.zeros(len(t_est), bool)
