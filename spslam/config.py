@@ -70,6 +70,7 @@ NonNeg = Annotated[float, Range(0.0)]
 Fraction = Annotated[float, Range(0.0, 1.0)]
 PosInt = Annotated[int, Range(1)]
 NonNegInt = Annotated[int, Range(0)]
+Topic = Annotated[str, Pattern(r"(/[A-Za-z0-9_~{}]+)*", "'' (choose) or an absolute topic name (/a/b)")]
 
 
 @dataclass(frozen=True)
@@ -302,6 +303,13 @@ class IngestConfig:
     """MCAP chunk compression: zstd, lz4 or none."""
     max_time_diff: NonNeg = 0.02
     """Maximum timestamp difference (s) when associating colour and depth."""
+    color_topic: Topic = ""
+    """ROS 2 bags: the colour topic (Image or CompressedImage); '' chooses one (see
+    pipeline/sources/rosbag.py). An error for other formats."""
+    depth_topic: Topic = ""
+    """ROS 2 bags: the depth topic (Image or compressedDepth CompressedImage); '' chooses one."""
+    info_topic: Topic = ""
+    """ROS 2 bags: the CameraInfo topic; '' takes the one beside the colour (else depth) topic."""
 
 
 @dataclass(frozen=True)

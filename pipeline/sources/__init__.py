@@ -48,13 +48,19 @@ def detect_format(path: Path) -> str:
 def open_source(path: Path, fmt: str = "auto", max_time_diff: float = 0.02, **opts) -> SourceSequence:
     """Open a recording as a SourceSequence. ``fmt`` is one of ``FORMATS`` or ``"auto"``
     (:func:`detect_format`). ``max_time_diff`` (seconds) is used by the time-stamped formats (tum,
-    rosbag); other ``opts`` go to the reader (e.g. ``color_topic`` / ``depth_topic`` for rosbag)."""
+    rosbag); other ``opts`` go to the reader (``color_topic`` / ``depth_topic`` / ``info_topic`` for
+    rosbag); an option the reader does not take is an InputError."""
     path = Path(path)
     if fmt == "auto":
         fmt = detect_format(path)
     if fmt not in READERS:
         raise InputError(path, f"unknown format {fmt!r} (formats: {', '.join(FORMATS)})")
     reader = READERS[fmt].open
-    if "max_time_diff" in inspect.signature(reader).parameters:
+    params = inspect.signature(reader).parameters
+    unused = sorted(k for k in opts if k not in params)
+    if unused:
+        raise InputError(path, f"option {', '.join(f'ingest.{k}' for k in unused)} does not apply to a {fmt} "
+                               "source (ROS 2 bags only)")
+    if "max_time_diff" in params:
         opts["max_time_diff"] = max_time_diff
     return reader(path, **opts)

@@ -23,6 +23,8 @@ from pipeline.sources.images import read_color, read_depth
 from pipeline.workspace import ARTIFACTS, Workspace, sha256_file, sha256_json
 from spslam.config import Config, IngestConfig
 
+TOPIC_KEYS = ("color_topic", "depth_topic", "info_topic")
+
 
 @dataclass(frozen=True)
 class IngestResult:
@@ -86,11 +88,15 @@ def run(ws: Workspace, cfg: Config, src: Path, force: bool = False,
         log: Callable[[str], None] = print) -> IngestResult:
     """Ingest ``src`` into ``ws``. Skipped when the source, config and code are unchanged."""
     src = Path(src)
-    seq = open_source(src, cfg.ingest.format, max_time_diff=cfg.ingest.max_time_diff)
+    topics = {k: v for k in TOPIC_KEYS if (v := getattr(cfg.ingest, k))}
+    seq = open_source(src, cfg.ingest.format, max_time_diff=cfg.ingest.max_time_diff, **topics)
     stage_cfg = {"ingest": dataclasses.asdict(cfg.ingest), "source": str(src.resolve())}
     inputs = {"source": fingerprint(seq.files)}
     log(f"ingest: {seq.format} sequence at {src} ({seq.num_frames} frames, "
         f"{seq.intrinsics.width}x{seq.intrinsics.height})")
+    if seq.extra.get("undistorted"):
+        log(f"ingest: undistorting colour and depth ({seq.extra['distortion_model']} "
+            f"{seq.extra['distortion']}); the scan's intrinsics are the undistorted images', distortion zero")
 
     def body(tmp: Path, key: str) -> dict:
         mcap = tmp / ARTIFACTS["ingest"]["scan"]
