@@ -21,10 +21,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from pipeline.report_pictures import plot_frames, plot_mesh_views  # noqa: E402
 from pipeline.workspace import ARTIFACTS  # noqa: E402
 
-__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors",
-           "plot_refine_losses", "plot_texture_preview", "plot_curves", "write_report",
+__all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_refine_losses", "plot_texture_preview", "plot_curves", "write_report",
            "metric_rows", "write_outputs", "headline"]
 
 _AXES = "xyz"
@@ -108,28 +108,6 @@ def plot_tracking(path: Path, rows: Sequence[dict]) -> Path:
     ax1.set_xlabel("frame [index]")
     ax1.set_ylabel("time per frame [ms]")
     return _save_panels(fig, (ax0, ax1), path)
-
-
-def plot_mesh_errors(path: Path, points, dist_m, threshold_m: float) -> Path:
-    """Top-down view of points sampled on the predicted mesh, coloured by their distance to the
-    ground truth (the accuracy distances), clipped at twice the threshold.
-
-    Args:
-        points: (N, 3) metres (ground-truth frame); dist_m: (N,) metres.
-    """
-    p, d = np.asarray(points, float), 100.0 * np.asarray(dist_m, float)
-    (a, b), _ = _view_axes(p)
-    order = np.argsort(d)  # the worst points drawn last, on top
-    fig, ax = plt.subplots(figsize=(7, 6))
-    sc = ax.scatter(p[order, a], p[order, b], c=d[order], s=2, cmap="viridis", vmin=0,
-                    vmax=200.0 * threshold_m, label="mesh samples (colour: accuracy)")
-    fig.colorbar(sc, ax=ax, label="distance to ground truth [cm]")
-    ax.set_xlabel(f"{_AXES[a]} [m]")
-    ax.set_ylabel(f"{_AXES[b]} [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"Reconstruction accuracy, top view ({_AXES[a]}-{_AXES[b]})")
-    ax.legend(loc="upper right", fontsize=8, markerscale=4)
-    return _save(fig, path)
 
 
 def plot_curves(path: Path, series: dict, xlabel: str, ylabel: str, title: str,
@@ -337,8 +315,8 @@ def _finite(value):
     return value
 
 
-def write_outputs(out_dir: Path, metrics: dict, frame_rows: Sequence[dict] | None = None
-                  ) -> list[Path]:
+def write_outputs(out_dir: Path, metrics: dict, frame_rows: Sequence[dict] | None = None,
+                  pictures: dict | None = None) -> list[Path]:
     """Write ``metrics.json`` (strict JSON: non-finite numbers as null), the PNG plots and the
     report into ``out_dir`` under the ``ARTIFACTS["eval"]`` names; return the files written.
 
@@ -346,6 +324,9 @@ def write_outputs(out_dir: Path, metrics: dict, frame_rows: Sequence[dict] | Non
         metrics: the result of :func:`pipeline.stages.evaluate.evaluate` (plus ``run`` and
             ``rendering`` in workspace mode); its ``series`` feed the plots.
         frame_rows: the slam stage's ``frames.csv`` rows, for the tracking plot.
+        pictures: images that stay out of metrics.json: ``mesh_views`` (the mesh coloured by
+            its error, :func:`pipeline.report_pictures.plot_mesh_views`) and ``frames`` (input
+            beside rendering, :func:`pipeline.report_pictures.plot_frames`).
     """
     names = ARTIFACTS["eval"]
     out_dir = Path(out_dir)
@@ -358,10 +339,11 @@ def write_outputs(out_dir: Path, metrics: dict, frame_rows: Sequence[dict] | Non
                               metrics["ate"]["rmse"]))
     if frame_rows:
         plots.append(plot_tracking(out_dir / names["plot_tracking"], frame_rows))
-    if metrics.get("reconstruction"):
-        mp = s["mesh_points"]
-        plots.append(plot_mesh_errors(out_dir / names["plot_mesh"], mp["xyz"], mp["dist_m"],
-                                      metrics["options"]["threshold"]))
+    pictures = pictures or {}
+    if pictures.get("mesh_views"):
+        plots.append(plot_mesh_views(out_dir / names["plot_mesh"], pictures["mesh_views"]))
+    if pictures.get("frames"):
+        plots.append(plot_frames(out_dir / names["plot_frames"], pictures["frames"]))
     clean = _finite(metrics)
     (out_dir / names["metrics"]).write_text(json.dumps(clean, indent=1, sort_keys=True) + "\n")
     md, page = write_report(out_dir, clean, plots,

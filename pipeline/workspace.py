@@ -74,6 +74,7 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "metrics": "metrics.json", "report_md": "report.md", "report_html": "report.html",
         "gt_trajectory": "gt_trajectory.txt", "plot_trajectory": "trajectory.png",
         "plot_ate": "ate.png", "plot_tracking": "tracking.png", "plot_mesh": "mesh_accuracy.png",
+        "plot_frames": "frames.png",
         "provenance": "provenance.json",
     },
 }

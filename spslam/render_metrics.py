@@ -53,7 +53,7 @@ def _inputs(rgb, depth, K, pose) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
 
 
 def render_frame_metrics(field, rgb, depth, K, pose, cfg: Config, stride: int = 4,
-                         chunk: int = 4096) -> dict:
+                         chunk: int = 4096, images: bool = False) -> dict:
     """Depth L1 and colour PSNR of ``field`` rendered from ``pose`` against one frame.
 
     Every ``stride``-th pixel per axis (rows and columns ``0, stride, ...``) with a valid depth
@@ -68,10 +68,13 @@ def render_frame_metrics(field, rgb, depth, K, pose, cfg: Config, stride: int = 
         K: (3, 3) intrinsics; pose: (4, 4) camera-to-world, OpenCV camera frame.
         cfg: the config (render sample counts, truncation).
         stride: pixel subsampling per axis (>= 1).
+        images: also return the rendered pixels as images of the subsampled grid.
     Returns:
         ``{"depth_l1_cm", "psnr_db", "pixels"}``: mean |rendered - observed| depth in cm, the
         PSNR of the colour MSE over the rendered pixels and channels, and the pixel count;
-        the two metrics are None when no pixel has depth.
+        the two metrics are None when no pixel has depth. With ``images``, also
+        ``"rgb_image"`` (h, w, 3) in [0, 1] and ``"depth_image"`` (h, w) metres, h = ceil(H /
+        stride), w = ceil(W / stride), NaN where no pixel was rendered (no observed depth).
     """
     if int(stride) < 1 or int(chunk) < 1:
         raise ValueError(f"stride and chunk must be >= 1, got {stride}, {chunk}")
@@ -79,8 +82,10 @@ def render_frame_metrics(field, rgb, depth, K, pose, cfg: Config, stride: int = 
     sub = torch.zeros_like(depth, dtype=torch.bool)
     sub[::stride, ::stride] = True
     vs, us = torch.nonzero(sub & torch.isfinite(depth) & (depth > 0), as_tuple=True)
+    grid = sub[:, 0].sum().item(), sub[0].sum().item()
+    pics = {"rgb_image": np.full((*grid, 3), np.nan), "depth_image": np.full(grid, np.nan)} if images else {}
     if len(vs) == 0:
-        return {"depth_l1_cm": None, "psnr_db": None, "pixels": 0}
+        return {"depth_l1_cm": None, "psnr_db": None, "pixels": 0, **pics}
     dtype, device = _field_dtype(field)
     abs_sum, sq_sum = 0.0, 0.0
     with torch.no_grad():
@@ -89,9 +94,11 @@ def render_frame_metrics(field, rgb, depth, K, pose, cfg: Config, stride: int = 
             uv = torch.stack([u, v], 1).to(device, dtype)
             origins, dirs = pixel_rays(uv, K.to(device, dtype), pose.to(device, dtype))
             out = render_rays(field, origins, dirs, depth[v, u].to(device, dtype), cfg)
-            d_err = out["depth"].cpu().to(torch.float64) - depth[v, u]
-            c_err = out["rgb"].cpu().to(torch.float64) - rgb[v, u]
-            abs_sum += float(d_err.abs().sum())
-            sq_sum += float((c_err ** 2).sum())
+            d_ren, c_ren = out["depth"].cpu().to(torch.float64), out["rgb"].cpu().to(torch.float64)
+            abs_sum += float((d_ren - depth[v, u]).abs().sum())
+            sq_sum += float(((c_ren - rgb[v, u]) ** 2).sum())
+            if images:
+                at = (v // stride).numpy(), (u // stride).numpy()
+                pics["depth_image"][at], pics["rgb_image"][at] = d_ren.numpy(), c_ren.numpy()
     n = len(vs)
-    return {"depth_l1_cm": 100.0 * abs_sum / n, "psnr_db": psnr(sq_sum / (3 * n)), "pixels": n}
+    return {"depth_l1_cm": 100.0 * abs_sum / n, "psnr_db": psnr(sq_sum / (3 * n)), "pixels": n, **pics}

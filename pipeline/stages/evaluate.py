@@ -7,11 +7,13 @@ and returns plain data):
   else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to what
   the scan carries (its poses; the mesh its source names, e.g. ``synth``'s ``mesh.ply``). The
   ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
-  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and ``frames.csv``; rendering metrics
-  from the slam model on held-out frames. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
+  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and
+  ``frames.csv``; rendering metrics from the slam model on held-out frames (three of them also
+  as pictures). Outputs go to ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 
+The report shows the predicted mesh coloured by its error (:mod:`pipeline.report_pictures`).
 A protocol step that cannot be applied (an unculled ground-truth mesh) is a warning in
 ``metrics.json`` (``warnings``), at the top of the report, and on the console.
 
@@ -29,23 +31,23 @@ from typing import Callable
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
 from pipeline import report
 from pipeline.errors import InputError
 from pipeline.mcap_io import DepthStream, ScanReader
 from pipeline.models import load_field, read_mesh
 from pipeline.provenance import provenance, write_provenance
+from pipeline.report_pictures import mesh_error_views
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
 from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_file
 from spslam.config import Config, EvalConfig, to_dict
 from spslam.metrics import associate, ate, rpe
-from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics, sample_surface
+from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
 from spslam.render_metrics import psnr, render_frame_metrics
 
 SCHEMA = 1
-PLOT_POINTS = 5000  # mesh samples kept for the accuracy plot
+FRAME_PICTURES = 3  # held-out frames shown beside their rendering in the report
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,20 +137,8 @@ def _culled(gt: trimesh.Trimesh, cameras: dict | None, o: EvalConfig, gt_mesh: P
                                    "faces_after": int(len(culled.faces))}}
 
 
-def _accuracy_points(pred: trimesh.Trimesh, gt: trimesh.Trimesh, o: EvalConfig, seed: int
-                     ) -> dict:
-    """A subsample of predicted-surface points with their distance to the ground-truth samples,
-    for the accuracy plot (same sampling as the metric, fewer points kept)."""
-    s_pred, s_gt = np.random.SeedSequence(seed).spawn(2)
-    n_plot = min(PLOT_POINTS, o.recon_points)
-    pts = sample_surface(pred, n_plot, np.random.default_rng(s_pred))
-    gt_pts = sample_surface(gt, o.recon_points, np.random.default_rng(s_gt))
-    d, _ = cKDTree(gt_pts).query(pts)
-    return {"xyz": np.round(pts, 4).tolist(), "dist_m": np.round(d, 4).tolist()}
-
-
 def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: int,
-           why: str = NO_CAMERAS) -> tuple[dict, dict]:
+           why: str = NO_CAMERAS, up_poses=None) -> tuple[dict, dict]:
     pred, gt = read_mesh(mesh), read_mesh(gt_mesh)
     steps = {"pred_transform": "none"}
     if alignment is not None:
@@ -160,13 +150,13 @@ def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: i
     res = reconstruction_metrics(pred, gt, n=o.recon_points, threshold=o.threshold, seed=seed)
     out = res.to_dict()
     out["protocol"] = {**out["protocol"], **steps, **cull}
-    return out, _accuracy_points(pred, gt, o, seed)
+    return out, mesh_error_views(pred.vertices, pred.faces, gt.vertices, gt.faces, up_poses)
 
 
 def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
              gt_mesh: Path | None = None, options: EvalConfig = EvalConfig(),
-             cameras: dict | None = None, seed: int = 0, no_cameras_why: str = NO_CAMERAS
-             ) -> dict:
+             cameras: dict | None = None, seed: int = 0, no_cameras_why: str = NO_CAMERAS,
+             pictures: dict | None = None) -> dict:
     """The evaluation protocol, shared by the workspace and the external mode.
 
     Args:
@@ -179,6 +169,8 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
             "poses_from": where the poses come from}``.
         seed: the surface sampling seed.
         no_cameras_why: why ``cameras`` is None, for the warning that the culling is skipped.
+        pictures: filled (when given) with the images for the report: ``mesh_views``, the
+            predicted mesh coloured by its error (:func:`pipeline.report_pictures.mesh_error_views`).
     Returns:
         plain JSON-serialisable data: ``ate``, ``rpe``, ``reconstruction`` (each with its
         protocol, None when not computed), ``inputs``, ``series`` (per-frame data for plots) and
@@ -196,8 +188,12 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
         out["series"].update(res.pop("series"))
         out.update(res)
     if mesh is not None and gt_mesh is not None:
-        out["reconstruction"], out["series"]["mesh_points"] = _recon(
-            Path(mesh), Path(gt_mesh), options, alignment, cameras, seed, no_cameras_why)
+        up_poses = cameras["poses"] if cameras else (
+            read_trajectory(Path(gt_traj))[1] if gt_traj else None)
+        out["reconstruction"], views = _recon(Path(mesh), Path(gt_mesh), options, alignment, cameras,
+                                              seed, no_cameras_why, up_poses)
+        if pictures is not None:
+            pictures["mesh_views"] = views
         if options.cull_gt and cameras is None:
             out["warnings"].append(culling_warning(no_cameras_why))
     return out
@@ -221,7 +217,8 @@ def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
     if traj is None and mesh is None:
         raise InputError(out_dir, "nothing to evaluate: give --traj/--gt-traj and/or "
                                   "--mesh/--gt-mesh")
-    metrics = evaluate(traj, gt_traj, mesh, gt_mesh, options)
+    pictures: dict = {}
+    metrics = evaluate(traj, gt_traj, mesh, gt_mesh, options, pictures=pictures)
     log_warnings(metrics, log)
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -229,7 +226,7 @@ def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        report.write_outputs(tmp, metrics)
+        report.write_outputs(tmp, metrics, pictures=pictures)
         replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -296,17 +293,23 @@ def source_gt_mesh(scan: Path) -> Path | None:
     return Path(path) if isinstance(path, str) and Path(path).is_file() else None
 
 
-def _rendering(held: list, traj: Path, field, cfg: Config, info) -> dict | None:
-    """Depth L1 / PSNR on the held-out frames, rendered from their estimated poses."""
+def _rendering(held: list, traj: Path, field, cfg: Config, info, pictures: dict) -> dict | None:
+    """Depth L1 / PSNR on the held-out frames, rendered from their estimated poses; the first,
+    middle and last of them also as images, in ``pictures["frames"]``."""
     if not held:
         return None
     t_est, p_est = read_trajectory(traj)
     ie, ig = associate(t_est, [f.timestamp for f in held], max_diff=1e-3)
-    per_frame = []
-    for e, g in zip(ie, ig):
+    shown = {int(k) for k in np.linspace(0, len(ie) - 1, FRAME_PICTURES).round()} if len(ie) else set()
+    per_frame, pictures["frames"] = [], []
+    for k, (e, g) in enumerate(zip(ie, ig)):
         f = held[g]
         m = render_frame_metrics(field, f.rgb, f.depth, info.K, p_est[e], cfg,
-                                 stride=cfg.eval.render_stride)
+                                 stride=cfg.eval.render_stride, images=k in shown)
+        if k in shown:
+            pictures["frames"].append({"frame": f.index, "rgb": f.rgb, "depth": f.depth,
+                                       "rgb_render": m.pop("rgb_image"),
+                                       "depth_render": m.pop("depth_image")})
         per_frame.append({"frame": f.index, **m})
     ok = [m for m in per_frame if m["pixels"] > 0]
     if not ok:
@@ -384,16 +387,17 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
             gt = tmp / names["gt_trajectory"]
             write_tum(gt, stamps, np.stack(gt_poses))
         cams, why = _cameras(reader, stamps, gt_poses, user.get("gt_traj"), cfg.eval)
+        pictures: dict = {}
         metrics = evaluate(est[0], gt, mesh[0] if mesh else None, user.get("gt_mesh"),
-                           cfg.eval, cams, seed=cfg.seed, no_cameras_why=why)
+                           cfg.eval, cams, seed=cfg.seed, no_cameras_why=why, pictures=pictures)
         metrics["inputs"].update(estimate_from=src, gt_traj_from="argument" if "gt_traj" in user
                                  else ("scan" if has_gt else None), gt_mesh_from=gt_mesh_from)
         if "gt_traj" not in user and has_gt:  # where it lies once the stage is in place
             metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
         metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
-        metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info)
-        report.write_outputs(tmp, metrics, rows)
+        metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info, pictures)
+        report.write_outputs(tmp, metrics, rows, pictures)
         write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))
         return {"headline": report.headline(metrics)}
 

@@ -67,7 +67,7 @@ def test_external_mode_writes_every_file(tmp_path):
     assert r["f1_pct"] > 90 and "ATE se3" in r["protocol"]["pred_transform"]
     assert r["protocol"]["gt_culling"].startswith("none")
     html = (out / names["report_html"]).read_text()
-    assert all(s.startswith("data:image/png") for s in _srcs(html))
+    assert all(s.startswith("data:image/png") for s in _srcs(html)) and "mesh_accuracy.png" in html
     assert not list(tmp_path.glob(".tmp-*"))
     _box(0.01).export(tmp_path / "pred_gt_frame.ply")
     raw = run_external(EST, tmp_path / "pred_gt_frame.ply", GT, tmp_path / "gt.ply", out,
@@ -141,8 +141,9 @@ def test_workspace_mode(tmp_path):
     assert 0 < rend["depth_l1_cm"] < 100 and 0 < rend["psnr_db"] < 60 and rend["frames"] == 2
     assert rend["protocol"]["heldout_excluded_from_mapping"] is False  # mapping.holdout_every 0
     html = (out / ARTIFACTS["eval"]["report_html"]).read_text()
-    srcs = _srcs(html)
-    assert len(srcs) == 3 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    srcs = _srcs(html)  # trajectory, ATE, tracking, and the held-out frames beside their rendering
+    assert len(srcs) == 4 and all(s.startswith("data:image/png;base64,") for s in srcs)
+    assert "frames.png" in html and (out / ARTIFACTS["eval"]["plot_frames"]).is_file()
     assert ws.record("eval")["status"] == "done" and "ATE RMSE" in lines[-1]
     again = []
     assert evaluate.run(ws, cfg, log=again.append) == m

@@ -99,3 +99,16 @@ def test_scene_field_runs_in_its_dtype():
     rgb = np.full((24, 32, 3), 128, np.uint8)
     m = render_frame_metrics(field, rgb, depth, K, np.eye(4), cfg, stride=4, chunk=10)
     assert m["pixels"] == 48 and math.isfinite(m["depth_l1_cm"]) and math.isfinite(m["psnr_db"])
+
+
+def test_images_hold_the_rendered_grid():
+    rgb, depth = _frame(h=23, w=31)
+    depth[4, 8] = 0.0  # no reading at grid cell (1, 2): not rendered
+    m = render_frame_metrics(WallField(1.5), rgb, depth, K, np.eye(4), Config(), stride=4, images=True)
+    assert m["rgb_image"].shape == (6, 8, 3) and m["depth_image"].shape == (6, 8)
+    rendered = np.isfinite(m["depth_image"])
+    assert rendered.sum() == m["pixels"] == 6 * 8 - 1 and not rendered[1, 2]
+    assert np.allclose(m["depth_image"][rendered], 1.5, atol=0.003)
+    assert np.allclose(m["rgb_image"][rendered], COLOUR, atol=1e-6)
+    assert np.isnan(m["rgb_image"][1, 2]).all()
+    assert "rgb_image" not in render_frame_metrics(WallField(1.5), rgb, depth, K, np.eye(4), Config())

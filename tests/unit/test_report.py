@@ -4,8 +4,7 @@ import re
 
 import numpy as np
 
-from pipeline.report import (metric_rows, plot_ate, plot_mesh_errors, plot_tracking,
-                             plot_trajectory, write_report)
+from pipeline.report import metric_rows, plot_ate, plot_tracking, plot_trajectory, write_report
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -38,8 +37,6 @@ def test_plots_draw_their_data(tmp_path):
          (1100, 374), ("#1f77b4", "#d62728")),         # per-frame ATE, RMSE line
         (plot_tracking(tmp_path / "k.png", rows), (1100, 572),
          ("#9467bd", "#1f77b4", "#ff7f0e")),           # loss, tracking and mapping times
-        (plot_mesh_errors(tmp_path / "m.png", gt, np.linspace(0, 0.1, 50), 0.05), (770, 660),
-         ("#440154", "#fde725")),                      # viridis at 0 and at 2x the threshold
     ]
     for path, size, colours in cases:
         assert path.read_bytes()[:8] == PNG
