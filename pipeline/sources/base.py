@@ -43,6 +43,8 @@ class SourceFrame:
     Exactly one of ``color_path`` / ``color_array`` is set, and one of ``depth_path`` /
     ``depth_array``. Arrays are used by readers whose source is not a file per image (bags).
     ``color_array`` is HxWx3 uint8 RGB; ``depth_array`` is HxW uint16 in source units.
+    ``color_jpeg``: the JPEG bytes ``color_array`` was decoded from, when the source carried them
+    and the pixels were not changed since (kept as they are in the scan instead of re-encoded).
     ``pose`` is 4x4 camera-to-world (OpenCV frame) or None when the source has none for this frame.
     """
 
@@ -53,6 +55,7 @@ class SourceFrame:
     color_array: np.ndarray | None = None
     depth_array: np.ndarray | None = None
     pose: np.ndarray | None = None
+    color_jpeg: bytes | None = None
 
 
 @dataclass

@@ -72,13 +72,14 @@ def _to_rgb8(img: np.ndarray, path: Path | str, bgr: bool) -> np.ndarray:
 
 
 def read_color(frame: SourceFrame, seq: SourceSequence) -> tuple[np.ndarray, bytes | None]:
-    """The frame's colour image as (HxWx3 uint8 RGB, original file bytes if the file is JPEG else None).
+    """The frame's colour image as (HxWx3 uint8 RGB, original bytes if the file (or the frame's
+    ``color_jpeg``) is JPEG else None).
 
     H x W equals the depth size (``seq.intrinsics``); see the module docstring for resizing.
     """
     if frame.color_array is not None:
         where: Path | str = frame.color_path or f"{seq.root} (frame {frame.index} colour)"
-        rgb, data = _to_rgb8(np.asarray(frame.color_array), where, bgr=False), None
+        rgb, data = _to_rgb8(np.asarray(frame.color_array), where, bgr=False), frame.color_jpeg
     elif frame.color_path is not None:
         where = frame.color_path
         data = _read_bytes(where)

@@ -79,6 +79,14 @@ def decode(msgtype: str, msg, where: str) -> np.ndarray:
     return _bgr_to_rgb8(img, where)
 
 
+def jpeg_bytes(msgtype: str, msg) -> bytes | None:
+    """The payload of a JPEG colour CompressedImage (to keep as it is), else None."""
+    if msgtype != COMPRESSED or role(msgtype, msg) != "colour":
+        return None
+    data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+    return data if data.startswith(b"\xff\xd8\xff") else None
+
+
 def _imdecode(data: bytes, where: str) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:

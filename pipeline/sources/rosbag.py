@@ -21,8 +21,9 @@
   (:mod:`pipeline.sources.undistort`: colour bilinear, depth nearest neighbour); an unsupported
   model is an error. ``extra`` records the CameraInfo topic, the model, the coefficients and
   whether the images were undistorted.
-- Frames carry ``color_array`` (HxWx3 uint8 RGB) and ``depth_array`` (HxW uint16); they are
-  decoded while streaming, so ``frames()`` re-reads the bag each time it is called.
+- Frames carry ``color_array`` (HxWx3 uint8 RGB) and ``depth_array`` (HxW uint16), and
+  ``color_jpeg`` for a JPEG CompressedImage left undistorted (the scan keeps those bytes); they
+  are decoded while streaming, so ``frames()`` re-reads the bag each time it is called.
 """
 
 from __future__ import annotations
@@ -204,11 +205,12 @@ def _scan(reader, bag: Path, color_topic: str | None, depth_topic: str | None, i
     return (ctopic, dtopic), intr, undo, record, stamps[ctopic], stamps[dtopic]
 
 
-def _decoded(conn, msg, bag: Path, colour: bool, undo: Undistorter | None) -> np.ndarray:
+def _decoded(conn, msg, bag: Path, colour: bool, undo: Undistorter | None) -> tuple[np.ndarray, bytes | None]:
+    """The decoded (and undistorted) image, and its JPEG bytes when the pixels are theirs."""
     img = ros_images.decode(conn.msgtype, msg, f"{bag} (topic {conn.topic})")
     if undo is None:
-        return img
-    return undo.color(img) if colour else undo.depth(img)
+        return img, ros_images.jpeg_bytes(conn.msgtype, msg)
+    return (undo.color(img) if colour else undo.depth(img)), None
 
 
 def _stream(bag: Path, topics: tuple[str, str], pairs: list[tuple[int, int]], times: list[float],
@@ -220,7 +222,7 @@ def _stream(bag: Path, topics: tuple[str, str], pairs: list[tuple[int, int]], ti
         conns = [c for t in topics for c in reader.connections
                  if c.topic == t and c.msgtype in ros_images.IMAGE_TYPES]
         counts = {t: 0 for t in topics}
-        pending: dict[int, dict[str, np.ndarray]] = {}
+        pending: dict[int, dict[str, tuple[np.ndarray, bytes | None]]] = {}
         next_k = 0
         for conn, msg in _messages(reader, bag, conns):
             key = (conn.topic, counts[conn.topic])
@@ -229,8 +231,9 @@ def _stream(bag: Path, topics: tuple[str, str], pairs: list[tuple[int, int]], ti
                 pending.setdefault(slot[key], {})[conn.topic] = _decoded(conn, msg, bag, conn.topic == topics[0], undo)
             while len(pending.get(next_k, {})) == 2:
                 arrays = pending.pop(next_k)
-                yield SourceFrame(index=next_k, timestamp=times[next_k], color_array=arrays[topics[0]],
-                                  depth_array=arrays[topics[1]])
+                (rgb, jpeg), (depth, _) = arrays[topics[0]], arrays[topics[1]]
+                yield SourceFrame(index=next_k, timestamp=times[next_k], color_array=rgb, depth_array=depth,
+                                  color_jpeg=jpeg)
                 next_k += 1
 
 

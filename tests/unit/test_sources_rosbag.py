@@ -248,7 +248,7 @@ def test_compressed_png_colour_and_16bit_compressed_depth_are_exact(tmp_path, co
     frames = list(seq.frames())
     assert len(frames) == 3
     for k, f in enumerate(frames):
-        assert np.array_equal(read_color(f, seq)[0], colours[k])
+        assert np.array_equal(read_color(f, seq)[0], colours[k]) and read_color(f, seq)[1] is None
         assert np.array_equal(read_depth(f, seq), depths[k])
 
 
@@ -268,6 +268,23 @@ def test_compressed_jpeg_colour_and_float_compressed_depth(tmp_path):
         assert np.all(err <= step_mm + 1.0) and f.depth_array.dtype == np.uint16
         assert np.all(f.depth_array[~valid] == 0)
     assert frames[0].depth_array[0, :3].tolist() == [0, 0, 0]
+    assert [f.color_jpeg for f in frames] == payloads  # kept as recorded
+
+
+def test_jpeg_payload_is_kept_in_the_scan(tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    from tests.helpers import run_cli
+
+    bag = tmp_path / "rec"
+    _, _, payloads = write_compressed_bag(bag, "rgb8; jpeg compressed bgr8", "16UC1")
+    code, _, err = run_cli(capsys, "ingest", bag, tmp_path / "ws")
+    assert code == 0, err
+    with (tmp_path / "ws" / "ingest" / "scan.mcap").open("rb") as stream:
+        colour = [(schema.name, msg.data) for schema, channel, msg in make_reader(stream).iter_messages()
+                  if channel.topic == "/camera/color"]
+    assert [name for name, _ in colour] == ["foxglove.CompressedImage"] * 3
+    assert all(payload in data for payload, (_, data) in zip(payloads, colour))  # the bytes, not a re-encoding
 
 
 def test_raw_image_preferred_and_compressed_topic_selectable(tmp_path):
