@@ -225,7 +225,7 @@ def write_compressed_bag(path: Path, colour_fmt: str, depth_enc: str, n: int = 3
         for k in range(n):
             t = 100.0 + k / 30
             ext = ".jpg" if "jpeg" in colour_fmt else ".png"
-            ok, enc = cv2.imencode(ext, colours[k][:, :, ::-1])
+            _, enc = cv2.imencode(ext, colours[k][:, :, ::-1])
             payloads.append(enc.tobytes())
             msgs = [(c, compressed_msg(t, colour_fmt, payloads[-1])),
                     (d, compressed_msg(t + 0.005, f"{depth_enc}; compressedDepth png",
