@@ -9,9 +9,9 @@ and a numeric field is ``Annotated`` with its :class:`Range`. ``from_dict`` chec
 it builds the config, so a bad value fails before any work starts, naming the key and the
 allowed values.
 
-``from_dict`` builds a :class:`Config` from nested plain data (a
-:class:`spslam.checked.ConfigError` names a bad key or value); ``to_dict`` is its inverse, so the
-resolved config can be saved and reloaded exactly. The checking machinery is
+``from_dict`` builds a :class:`Config` from nested plain data (a :class:`ConfigError` names a
+bad key or value); ``to_dict`` is its inverse, so the resolved config can be saved and reloaded
+exactly. The checking machinery is
 :mod:`spslam.checked`.
 """
 
@@ -31,6 +31,10 @@ from .checked import (
     Range,
     build,
 )
+from .checked import ConfigError as ConfigError  # from_dict's error, importable from here
+
+Topic = Annotated[str, Pattern(r"(/[A-Za-z0-9_~{}]+)*",
+                               "'' (choose) or an absolute topic name (/a/b)")]
 
 
 @dataclass(frozen=True)
@@ -276,6 +280,13 @@ class IngestConfig(Checked):
     """MCAP chunk compression: zstd, lz4 or none."""
     max_time_diff: NonNeg = 0.02
     """Maximum timestamp difference (s) when associating colour and depth."""
+    color_topic: Topic = ""
+    """ROS 2 bags: the colour topic (Image or CompressedImage); '' chooses one (see
+    pipeline/sources/rosbag.py). An error for other formats."""
+    depth_topic: Topic = ""
+    """ROS 2 bags: the depth topic (Image or compressedDepth CompressedImage); '' chooses one."""
+    info_topic: Topic = ""
+    """ROS 2 bags: the CameraInfo topic; '' takes the one beside the colour (else depth) topic."""
 
 
 @dataclass(frozen=True)

@@ -8,11 +8,12 @@ and returns plain data):
   the scan carries (its poses; the mesh its source names, e.g. ``synth``'s ``mesh.ply``). The
   ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
   scan's frames by timestamp, else the scan's). Run metrics come from the manifest and
-  ``frames.csv``; rendering metrics from the slam model on held-out frames. Outputs go to
-  ``WS/eval/`` through ``ws.run_stage``.
+  ``frames.csv``; rendering metrics from the slam model on held-out frames (three of them also
+  as pictures). Outputs go to ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 
+The report shows the predicted mesh coloured by its error (:mod:`pipeline.report_pictures`).
 A protocol step that cannot be applied (an unculled ground-truth mesh) is a warning in
 ``metrics.json`` (``warnings``), at the top of the report, and on the console.
 
@@ -30,24 +31,24 @@ from typing import Callable
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
 from pipeline import report
 from pipeline.errors import InputError
 from pipeline.loaders import load_field, read_mesh
 from pipeline.mcap_io import DepthStream, ScanReader
 from pipeline.provenance import provenance, write_provenance
+from pipeline.report_pictures import mesh_error_views
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
 from pipeline.workspace import ARTIFACTS, Workspace, replace_dir
 from spslam.config import Config, EvalConfig, to_dict
 from spslam.hashing import sha256_file
-from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics, sample_surface
+from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
 from spslam.render_metrics import psnr, render_frame_metrics
 from spslam.traj_metrics import associate, ate, rpe
 
 SCHEMA = 1
-PLOT_POINTS = 5000  # mesh samples kept for the accuracy plot
+FRAME_PICTURES = 3  # held-out frames shown beside their rendering in the report
 
 
 # ---------------------------------------------------------------------------------------------
@@ -137,20 +138,8 @@ def _culled(gt: trimesh.Trimesh, cameras: dict | None, o: EvalConfig, gt_mesh: P
                                    "faces_after": int(len(culled.faces))}}
 
 
-def _accuracy_points(pred: trimesh.Trimesh, gt: trimesh.Trimesh, o: EvalConfig, seed: int
-                     ) -> dict:
-    """A subsample of predicted-surface points with their distance to the ground-truth samples,
-    for the accuracy plot (same sampling as the metric, fewer points kept)."""
-    s_pred, s_gt = np.random.SeedSequence(seed).spawn(2)
-    n_plot = min(PLOT_POINTS, o.recon_points)
-    pts = sample_surface(pred, n_plot, np.random.default_rng(s_pred))
-    gt_pts = sample_surface(gt, o.recon_points, np.random.default_rng(s_gt))
-    d, _ = cKDTree(gt_pts).query(pts)
-    return {"xyz": np.round(pts, 4).tolist(), "dist_m": np.round(d, 4).tolist()}
-
-
 def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: int,
-           why: str = NO_CAMERAS) -> tuple[dict, dict]:
+           why: str = NO_CAMERAS, up_poses=None) -> tuple[dict, dict]:
     pred, gt = read_mesh(mesh), read_mesh(gt_mesh)
     steps = {"pred_transform": "none"}
     if alignment is not None:
@@ -162,13 +151,13 @@ def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: i
     res = reconstruction_metrics(pred, gt, n=o.recon_points, threshold=o.threshold, seed=seed)
     out = res.to_dict()
     out["protocol"] = {**out["protocol"], **steps, **cull}
-    return out, _accuracy_points(pred, gt, o, seed)
+    return out, mesh_error_views(pred.vertices, pred.faces, gt.vertices, gt.faces, up_poses)
 
 
 def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
              gt_mesh: Path | None = None, options: EvalConfig = EvalConfig(),
-             cameras: dict | None = None, seed: int = 0, no_cameras_why: str = NO_CAMERAS
-             ) -> dict:
+             cameras: dict | None = None, seed: int = 0, no_cameras_why: str = NO_CAMERAS,
+             pictures: dict | None = None) -> dict:
     """The evaluation protocol, shared by the workspace and the external mode.
 
     Args:
@@ -181,25 +170,43 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
             "poses_from": where the poses come from}``.
         seed: the surface sampling seed.
         no_cameras_why: why ``cameras`` is None, for the warning that the culling is skipped.
+        pictures: filled (when given) with the images for the report: ``mesh_views``, the
+            predicted mesh coloured by its error
+            (:func:`pipeline.report_pictures.mesh_error_views`).
     Returns:
         plain JSON-serialisable data: ``ate``, ``rpe``, ``reconstruction`` (each with its
         protocol, None when not computed), ``inputs``, ``series`` (per-frame data for plots) and
         ``warnings`` (protocol steps that could not be applied, one sentence each).
     """
-    out: dict = {"schema": SCHEMA, "warnings": [], "ate": None, "rpe": None,
-                 "reconstruction": None,
-                 "inputs": {k: None if v is None else str(v) for k, v in
-                            (("traj", traj), ("gt_traj", gt_traj), ("mesh", mesh),
-                             ("gt_mesh", gt_mesh))},
-                 "options": dataclasses.asdict(options), "series": {}}
+    out: dict = {
+        "schema": SCHEMA,
+        "warnings": [],
+        "ate": None,
+        "rpe": None,
+        "reconstruction": None,
+        "inputs": {
+            k: None if v is None else str(v)
+            for k, v in (("traj", traj), ("gt_traj", gt_traj), ("mesh", mesh), ("gt_mesh", gt_mesh))
+        },
+        "options": dataclasses.asdict(options),
+        "series": {},
+    }
     alignment = None
     if traj is not None and gt_traj is not None:
         res, alignment = _trajectory_metrics(Path(traj), Path(gt_traj), options)
         out["series"].update(res.pop("series"))
         out.update(res)
     if mesh is not None and gt_mesh is not None:
-        out["reconstruction"], out["series"]["mesh_points"] = _recon(
-            Path(mesh), Path(gt_mesh), options, alignment, cameras, seed, no_cameras_why)
+        up_poses = (
+            cameras["poses"]
+            if cameras
+            else (read_trajectory(Path(gt_traj))[1] if gt_traj else None)
+        )
+        out["reconstruction"], views = _recon(
+            Path(mesh), Path(gt_mesh), options, alignment, cameras, seed, no_cameras_why, up_poses
+        )
+        if pictures is not None:
+            pictures["mesh_views"] = views
         if options.cull_gt and cameras is None:
             out["warnings"].append(culling_warning(no_cameras_why))
     return out
@@ -211,19 +218,30 @@ def log_warnings(metrics: dict, log: Callable[[str], None]) -> None:
         log(f"eval: WARNING: {w}")
 
 
-def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
-                 gt_mesh: Path | None, out_dir: Path, options: EvalConfig = EvalConfig(),
-                 log: Callable[[str], None] = print) -> dict:
+def run_external(
+    traj: Path | None,
+    mesh: Path | None,
+    gt_traj: Path | None,
+    gt_mesh: Path | None,
+    out_dir: Path,
+    options: EvalConfig = EvalConfig(),
+    log: Callable[[str], None] = print,
+) -> dict:
     """Evaluate a third-party result with the same protocol; write the same files into
     ``out_dir`` atomically (a temp folder next to it, then a rename). Returns the metrics."""
     if (traj is None) != (gt_traj is None) or (mesh is None) != (gt_mesh is None):
-        missing = "--gt-traj" if traj is not None and gt_traj is None else (
-            "--traj" if gt_traj is not None and traj is None else "--mesh / --gt-mesh pair")
+        missing = (
+            "--gt-traj"
+            if traj is not None and gt_traj is None
+            else ("--traj" if gt_traj is not None and traj is None else "--mesh / --gt-mesh pair")
+        )
         raise InputError(out_dir, f"incomplete inputs: {missing} missing")
     if traj is None and mesh is None:
-        raise InputError(out_dir, "nothing to evaluate: give --traj/--gt-traj and/or "
-                                  "--mesh/--gt-mesh")
-    metrics = evaluate(traj, gt_traj, mesh, gt_mesh, options)
+        raise InputError(
+            out_dir, "nothing to evaluate: give --traj/--gt-traj and/or --mesh/--gt-mesh"
+        )
+    pictures: dict = {}
+    metrics = evaluate(traj, gt_traj, mesh, gt_mesh, options, pictures=pictures)
     log_warnings(metrics, log)
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -231,7 +249,7 @@ def run_external(traj: Path | None, mesh: Path | None, gt_traj: Path | None,
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        report.write_outputs(tmp, metrics)
+        report.write_outputs(tmp, metrics, pictures=pictures)
         replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -274,8 +292,9 @@ def _scan_ground_truth(reader: ScanReader, every: int) -> tuple[list, list, list
     return stamps, poses, held
 
 
-def _cameras(reader: ScanReader, stamps: list, scan_poses: list, gt_traj: Path | None,
-             o: EvalConfig) -> tuple[dict | None, str]:
+def _cameras(
+    reader: ScanReader, stamps: list, scan_poses: list, gt_traj: Path | None, o: EvalConfig
+) -> tuple[dict | None, str]:
     """The ground-truth cameras that cull the ground-truth mesh, from ``gt_traj`` when given
     (matched to the scan's frames by timestamp) else from the poses the scan carries; or None
     and why not."""
@@ -291,9 +310,14 @@ def _cameras(reader: ScanReader, stamps: list, scan_poses: list, gt_traj: Path |
     else:
         return None, "the scan carries no ground-truth poses and no --gt-traj was given"
     stream = DepthStream(reader)
-    return {"poses": poses, "K": reader.info.K, "width": reader.info.width,
-            "height": reader.info.height, "depth": lambda j: stream(int(frames[j])),
-            "poses_from": source}, ""
+    return {
+        "poses": poses,
+        "K": reader.info.K,
+        "width": reader.info.width,
+        "height": reader.info.height,
+        "depth": lambda j: stream(int(frames[j])),
+        "poses_from": source,
+    }, ""
 
 
 def source_gt_mesh(scan: Path) -> Path | None:
@@ -306,33 +330,61 @@ def source_gt_mesh(scan: Path) -> Path | None:
     return Path(path) if isinstance(path, str) and Path(path).is_file() else None
 
 
-def _rendering(held: list, traj: Path, field, cfg: Config, info) -> dict | None:
-    """Depth L1 / PSNR on the held-out frames, rendered from their estimated poses."""
+def _rendering(held: list, traj: Path, field, cfg: Config, info, pictures: dict) -> dict | None:
+    """Depth L1 / PSNR on the held-out frames, rendered from their estimated poses; the first,
+    middle and last of them also as images, in ``pictures["frames"]``."""
     if not held:
         return None
     t_est, p_est = read_trajectory(traj)
     ie, ig = associate(t_est, [f.timestamp for f in held], max_diff=1e-3)
-    per_frame = []
-    for e, g in zip(ie, ig, strict=True):
+    shown = (
+        {int(k) for k in np.linspace(0, len(ie) - 1, FRAME_PICTURES).round()} if len(ie) else set()
+    )
+    per_frame, pictures["frames"] = [], []
+    for k, (e, g) in enumerate(zip(ie, ig, strict=True)):
         f = held[g]
-        m = render_frame_metrics(field, f.rgb, f.depth, info.K, p_est[e], cfg,
-                                 stride=cfg.eval.render_stride)
+        m = render_frame_metrics(
+            field,
+            f.rgb,
+            f.depth,
+            info.K,
+            p_est[e],
+            cfg,
+            stride=cfg.eval.render_stride,
+            images=k in shown,
+        )
+        if k in shown:
+            pictures["frames"].append(
+                {
+                    "frame": f.index,
+                    "rgb": f.rgb,
+                    "depth": f.depth,
+                    "rgb_render": m.pop("rgb_image"),
+                    "depth_render": m.pop("depth_image"),
+                }
+            )
         per_frame.append({"frame": f.index, **m})
     ok = [m for m in per_frame if m["pixels"] > 0]
     if not ok:
         return None
     w = np.array([m["pixels"] for m in ok], float)
     mse = np.array([10.0 ** (-m["psnr_db"] / 10.0) for m in ok])
-    return {"depth_l1_cm": float(np.sum(w * [m["depth_l1_cm"] for m in ok]) / w.sum()),
-            "psnr_db": psnr(float(np.sum(w * mse) / w.sum())), "frames": len(ok),
-            "per_frame": per_frame,
-            "protocol": {"heldout": f"frames with (index + 1) % {cfg.eval.heldout_every} == 0",
-                         "heldout_excluded_from_mapping":
-                             cfg.mapping.heldout_every == cfg.eval.heldout_every,
-                         "pose": "estimated", "pixel_stride": cfg.eval.render_stride,
-                         "samples": "depth-guided, bin midpoints (deterministic)",
-                         "aggregate": "pixel-weighted mean depth L1; PSNR of the pooled MSE",
-                         "depth_unit": "cm", "colour_range": "[0, 1]"}}
+    return {
+        "depth_l1_cm": float(np.sum(w * [m["depth_l1_cm"] for m in ok]) / w.sum()),
+        "psnr_db": psnr(float(np.sum(w * mse) / w.sum())),
+        "frames": len(ok),
+        "per_frame": per_frame,
+        "protocol": {
+            "heldout": f"frames with (index + 1) % {cfg.eval.heldout_every} == 0",
+            "heldout_excluded_from_mapping": cfg.mapping.heldout_every == cfg.eval.heldout_every,
+            "pose": "estimated",
+            "pixel_stride": cfg.eval.render_stride,
+            "samples": "depth-guided, bin midpoints (deterministic)",
+            "aggregate": "pixel-weighted mean depth L1; PSNR of the pooled MSE",
+            "depth_unit": "cm",
+            "colour_range": "[0, 1]",
+        },
+    }
 
 
 def _run_section(ws: Workspace, stats: Path, field, cfg: Config) -> tuple[dict, list]:
@@ -340,14 +392,24 @@ def _run_section(ws: Workspace, stats: Path, field, cfg: Config) -> tuple[dict, 
     manifest = ws.read_manifest()
     slam_rec = manifest["stages"]["slam"]
     costs = stage_costs(manifest)
-    run = {**costs, "peak_gpu_mb": slam_rec.get("result", {}).get("peak_gpu_mb"),
-           "device": cfg.device, **loop_costs(rows, slam_rec.get("wall_s")),
-           **model_size(field), "definitions": DEFINITIONS}
+    run = {
+        **costs,
+        "peak_gpu_mb": slam_rec.get("result", {}).get("peak_gpu_mb"),
+        "device": cfg.device,
+        **loop_costs(rows, slam_rec.get("wall_s")),
+        **model_size(field),
+        "definitions": DEFINITIONS,
+    }
     return run, rows
 
 
-def _ground_truth_files(scan: Path, has_mesh: bool, gt_traj: Path | None, gt_mesh: Path | None,
-                        log: Callable[[str], None]) -> tuple[dict[str, Path], str | None]:
+def _ground_truth_files(
+    scan: Path,
+    has_mesh: bool,
+    gt_traj: Path | None,
+    gt_mesh: Path | None,
+    log: Callable[[str], None],
+) -> tuple[dict[str, Path], str | None]:
     """The ground-truth files given (checked to exist), plus the mesh the source carries when
     none is given; and where the mesh comes from (``argument``, ``source`` or None)."""
     user = {k: Path(p) for k, p in (("gt_traj", gt_traj), ("gt_mesh", gt_mesh)) if p is not None}
@@ -356,8 +418,10 @@ def _ground_truth_files(scan: Path, has_mesh: bool, gt_traj: Path | None, gt_mes
             raise InputError(p, f"no such file ({k})")
     if "gt_mesh" in user:
         if not has_mesh:
-            log("eval: a ground-truth mesh was given but the mesh stage is not done: "
-                "no reconstruction metrics")
+            log(
+                "eval: a ground-truth mesh was given but the mesh stage is not done: "
+                "no reconstruction metrics"
+            )
         return user, "argument"
     carried = source_gt_mesh(scan)
     if carried is None:
@@ -367,8 +431,14 @@ def _ground_truth_files(scan: Path, has_mesh: bool, gt_traj: Path | None, gt_mes
     return {**user, "gt_mesh": carried}, "source"
 
 
-def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path | None = None,
-        force: bool = False, log: Callable[[str], None] = print) -> dict:
+def run(
+    ws: Workspace,
+    cfg: Config,
+    gt_traj: Path | None = None,
+    gt_mesh: Path | None = None,
+    force: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
     """Evaluate the workspace's results; outputs in ``WS/eval/``. Returns the metrics."""
     ws.require_done("slam")
     src = "refine" if _done_artifact(ws, "refine", "trajectory") else "slam"
@@ -378,9 +448,14 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
     mesh = _done_artifact(ws, "mesh", "mesh")
     scan = _upstream(ws, "ingest", "scan")
     user, gt_mesh_from = _ground_truth_files(scan[0], mesh is not None, gt_traj, gt_mesh, log)
-    inputs = {"trajectory": est[1], "model": model[1], "stats": stats[1], "scan": scan[1],
-              "mesh": mesh[1] if mesh else None,
-              **{k: sha256_file(p) for k, p in user.items()}}
+    inputs = {
+        "trajectory": est[1],
+        "model": model[1],
+        "stats": stats[1],
+        "scan": scan[1],
+        "mesh": mesh[1] if mesh else None,
+        **{k: sha256_file(p) for k, p in user.items()},
+    }
     full = to_dict(cfg)
     scfg = {k: full[k] for k in EVAL_SECTIONS}
 
@@ -394,16 +469,29 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
             gt = tmp / names["gt_trajectory"]
             write_tum(gt, stamps, np.stack(gt_poses))
         cams, why = _cameras(reader, stamps, gt_poses, user.get("gt_traj"), cfg.eval)
-        metrics = evaluate(est[0], gt, mesh[0] if mesh else None, user.get("gt_mesh"),
-                           cfg.eval, cams, seed=cfg.seed, no_cameras_why=why)
-        metrics["inputs"].update(estimate_from=src, gt_traj_from="argument" if "gt_traj" in user
-                                 else ("scan" if has_gt else None), gt_mesh_from=gt_mesh_from)
+        pictures: dict = {}
+        metrics = evaluate(
+            est[0],
+            gt,
+            mesh[0] if mesh else None,
+            user.get("gt_mesh"),
+            cfg.eval,
+            cams,
+            seed=cfg.seed,
+            no_cameras_why=why,
+            pictures=pictures,
+        )
+        metrics["inputs"].update(
+            estimate_from=src,
+            gt_traj_from="argument" if "gt_traj" in user else ("scan" if has_gt else None),
+            gt_mesh_from=gt_mesh_from,
+        )
         if "gt_traj" not in user and has_gt:  # where it lies once the stage is in place
             metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
         metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
-        metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info)
-        report.write_outputs(tmp, metrics, rows)
+        metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info, pictures)
+        report.write_outputs(tmp, metrics, rows, pictures)
         write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))
         return {"headline": report.headline(metrics)}
 
@@ -411,6 +499,8 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
     metrics = json.loads((outcome.out_dir / ARTIFACTS["eval"]["metrics"]).read_text())
     log_warnings(metrics, log)
     if not outcome.skipped:
-        log(f"eval: {report.headline(metrics)}; report in "
-            f"{outcome.out_dir / ARTIFACTS['eval']['report_html']}")
+        log(
+            f"eval: {report.headline(metrics)}; report in "
+            f"{outcome.out_dir / ARTIFACTS['eval']['report_html']}"
+        )
     return metrics

@@ -24,6 +24,8 @@ from pipeline.workspace import ARTIFACTS, Workspace, sha256_json
 from spslam.config import Config, IngestConfig
 from spslam.hashing import sha256_file
 
+TOPIC_KEYS = ("color_topic", "depth_topic", "info_topic")
+
 
 @dataclass(frozen=True)
 class IngestResult:
@@ -87,23 +89,34 @@ def run(ws: Workspace, cfg: Config, src: Path, force: bool = False,
         log: Callable[[str], None] = print) -> IngestResult:
     """Ingest ``src`` into ``ws``. Skipped when the source, config and code are unchanged."""
     src = Path(src)
-    seq = open_source(src, cfg.ingest.format, max_time_diff=cfg.ingest.max_time_diff)
+    topics = {k: v for k in TOPIC_KEYS if (v := getattr(cfg.ingest, k))}
+    seq = open_source(src, cfg.ingest.format, max_time_diff=cfg.ingest.max_time_diff, **topics)
     stage_cfg = {"ingest": dataclasses.asdict(cfg.ingest), "source": str(src.resolve())}
     inputs = {"source": fingerprint(seq.files)}
     log(f"ingest: {seq.format} sequence at {src} ({seq.num_frames} frames, "
         f"{seq.intrinsics.width}x{seq.intrinsics.height})")
+    if seq.extra.get("undistorted"):
+        log(
+            f"ingest: undistorting colour and depth ({seq.extra['distortion_model']} "
+            f"{seq.extra['distortion']}); the scan's intrinsics are the undistorted images', "
+            "distortion zero"
+        )
 
     def body(tmp: Path, key: str) -> dict:
         mcap = tmp / ARTIFACTS["ingest"]["scan"]
         n, hashes = _write(seq, cfg.ingest, mcap)
-        write_provenance(tmp / ARTIFACTS["ingest"]["provenance"],
-                         provenance("ingest", stage_cfg, {"source_files": hashes}, key))
+        write_provenance(
+            tmp / ARTIFACTS["ingest"]["provenance"],
+            provenance("ingest", stage_cfg, {"source_files": hashes}, key),
+        )
         return {"frames": n, "format": seq.format, "bytes": mcap.stat().st_size}
 
     outcome = ws.run_stage("ingest", stage_cfg, inputs, body, force=force, log=log)
     mcap = ws.artifact("ingest", "scan")
     res = outcome.record.get("result", {})
     if not outcome.skipped:
-        log(f"ingest: wrote {res['frames']} frames to {mcap} "
-            f"({res['bytes'] / max(res['frames'], 1) / 1e6:.2f} MB/frame)")
+        log(
+            f"ingest: wrote {res['frames']} frames to {mcap} "
+            f"({res['bytes'] / max(res['frames'], 1) / 1e6:.2f} MB/frame)"
+        )
     return IngestResult(mcap, res.get("frames", 0), res.get("bytes", 0), outcome.skipped)

@@ -4,11 +4,11 @@ import pytest
 
 from pipeline.errors import RecipeError
 from pipeline.recipes import RECIPES_DIR, dump_config, load_recipe, load_saved, parse_overrides
-from spslam.checked import ConfigError
 from spslam.config import (
     RENAMED,
     CheckpointConfig,
     Config,
+    ConfigError,
     LearningRates,
     MeshConfig,
     VolumeConfig,
