@@ -1,8 +1,10 @@
 """Microsoft 7-Scenes reader (also fits other recordings in the same layout).
 
-Layout, in one folder: ``frame-XXXXXX.color.png``, ``frame-XXXXXX.depth.png`` (uint16 millimetres;
-0 and 65535 mean no measurement -> ``depth_invalid = (0, 65535)``), ``frame-XXXXXX.pose.txt`` (4x4
-camera-to-world, OpenCV frame, used as stored; a missing pose file gives None).
+Layout, in one folder: ``frame-XXXXXX.color.png`` or ``frame-XXXXXX.color.jpg`` (12-Scenes and
+several 7-Scenes exports ship JPEG; where both exist for a frame the lossless PNG is read),
+``frame-XXXXXX.depth.png`` (uint16 millimetres; 0 and 65535 mean no measurement ->
+``depth_invalid = (0, 65535)``), ``frame-XXXXXX.pose.txt`` (4x4 camera-to-world, OpenCV frame,
+used as stored; a missing pose file gives None).
 
 Frame ids may be non-contiguous (some recordings keep every other frame). Frames are sorted by id;
 ``SourceFrame.index`` is the 0-based position and the id is kept in the timestamp as id / 30 s
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.errors import InputError
 from pipeline.sources import common
 from pipeline.sources.base import Intrinsics, SourceSequence
 
@@ -29,6 +32,17 @@ def looks_like(path: Path) -> bool:
     return path.is_dir() and any(path.glob("frame-*.depth.png"))
 
 
+def color_files(root: Path, has_depth: bool) -> dict[int, Path]:
+    """``{id: colour image}``: ``frame-*.color.png``, else ``frame-*.color.jpg`` for that id.
+    InputError naming the folder when it has depth images but colour images of neither kind."""
+    colors = common.numbered_files(root, r"frame-(\d+)\.color\.jpe?g")
+    colors.update(common.numbered_files(root, r"frame-(\d+)\.color\.png"))
+    if has_depth and not colors:
+        raise InputError(root, "7-Scenes folder has frame-*.depth.png but no colour images "
+                               "(neither frame-*.color.png nor frame-*.color.jpg)")
+    return dict(sorted(colors.items()))
+
+
 def read_intrinsics(root: Path, width: int, height: int) -> tuple[Intrinsics, Path | None]:
     """(intrinsics, the file read or None) for images of ``width`` x ``height``."""
     k_path = common.first_existing(root / name for name in K_FILES)
@@ -40,8 +54,8 @@ def read_intrinsics(root: Path, width: int, height: int) -> tuple[Intrinsics, Pa
 def open(path: Path) -> SourceSequence:  # noqa: A001 - reader interface
     """Open a 7-Scenes-layout folder (see the module docstring)."""
     root = common.require_dir(Path(path), "7-Scenes folder")
-    colors = common.numbered_files(root, r"frame-(\d+)\.color\.png")
     depths = common.numbered_files(root, r"frame-(\d+)\.depth\.png")
+    colors = color_files(root, bool(depths))
     ids = common.pair_numbered(colors, depths)
     width, height = common.image_size(depths[ids[0]]) if ids else (640, 480)
     intr, k_path = read_intrinsics(root, width, height)

@@ -179,6 +179,40 @@ def test_7scenes_colour_depth_size_mismatch(tmp_path):
     assert info.value.path.endswith("frame-000015.color.png")
 
 
+def test_7scenes_jpeg_colour(tmp_path):
+    """12-Scenes-style JPEG colour: read through cv2, the JPEG bytes kept for the MCAP; a frame with
+    both kinds reads the PNG."""
+    root = tmp_path / "jpg"
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[:, : W // 2] = (20, 120, 220)  # BGR on disk; flat halves survive JPEG almost exactly
+    root.mkdir()
+    for k in (3, 4):
+        assert cv2.imwrite(str(root / f"frame-{k:06d}.color.jpg"), rgb)
+        write_image(root / f"frame-{k:06d}.depth.png", depth=True, seed=k)
+    assert detect_format(root) == "7scenes"
+    seq = open_source(root)
+    frames = list(seq.frames())
+    assert [f.color_path.name for f in frames] == ["frame-000003.color.jpg", "frame-000004.color.jpg"]
+    got, data = read_color(frames[0], seq)
+    want = cv2.cvtColor(cv2.imread(str(frames[0].color_path)), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(got, want) and data == frames[0].color_path.read_bytes()
+    assert np.abs(got[2, 1].astype(int) - (220, 120, 20)).max() <= 3
+    png = write_image(root / "frame-000004.color.png", seed=9)
+    frames = list(open_source(root).frames())
+    assert frames[1].color_path.name == "frame-000004.color.png"
+    got, data = read_color(frames[1], seq)
+    assert np.array_equal(got, png[..., ::-1]) and data is None
+
+
+def test_7scenes_depth_without_any_colour(tmp_path):
+    for k in (0, 1):
+        write_image(tmp_path / f"frame-{k:06d}.depth.png", depth=True, seed=k)
+    (tmp_path / "frame-000000.color.bmp").write_bytes(b"x")
+    with pytest.raises(InputError, match="neither frame-\\*.color.png nor frame-\\*.color.jpg") as info:
+        open_source(tmp_path, fmt="7scenes")
+    assert info.value.path == str(tmp_path)
+
+
 def test_empty_folder_is_an_empty_sequence(tmp_path):
     with pytest.raises(InputError, match="empty sequence"):
         open_source(tmp_path, fmt="7scenes")
