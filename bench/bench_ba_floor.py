@@ -51,7 +51,7 @@ class GroundTruthEntry(SpSlam):
         if self.first_inv is None:
             self.first_inv = np.linalg.inv(T)
         rel = torch.from_numpy(self.first_inv @ T)
-        return matrix_to_pose7(rel).float().to(self.device), float("nan"), 0
+        return matrix_to_pose7(rel).float().to(self.device), float("nan"), 0, None
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) -> dict:

@@ -12,8 +12,10 @@ as strings) travels to the workers.
 A scan's failure is recorded with its one-line error, the child's exit status and the tail of
 its log, and the others go on; a failed task is tried again ``options.retries`` times (Dask
 ``retries=``). At the end ``ROOT/batch_summary.md`` and ``ROOT/batch_summary.json`` list every
-scan's status, ATE and F1 (from ``eval/metrics.json``), compute time (from its manifest), exit
-status and error.
+scan's status, ATE and F1 (from ``eval/metrics.json``), the slam stage's scan verdict (ok /
+suspect / failed, with its reason and flagged frames, from the manifest: no ground truth needed),
+compute time (from its manifest), exit status and error; the Markdown lists the scans to look at
+(verdict suspect or failed) first.
 """
 
 from __future__ import annotations
@@ -78,6 +80,19 @@ def read_metrics(ws: Workspace) -> dict:
     return out
 
 
+def read_verdict(ws: Workspace) -> dict:
+    """The slam stage's scan verdict as ``{verdict, verdict_reason, flagged_frames}``, when done."""
+    try:
+        rec = ws.read_manifest()["stages"].get("slam", {})
+    except PipelineError:
+        return {}
+    health = rec.get("result", {}).get("health") if rec.get("status") == "done" else None
+    if not health:
+        return {}
+    return {"verdict": health["verdict"], "verdict_reason": health["reason"],
+            "flagged_frames": list(health["flagged_frames"])}
+
+
 def compute_seconds(ws: Workspace, stages: tuple[str, ...]) -> float | None:
     """Wall seconds the done stages of ``stages`` took when they ran (from the manifest), so a
     rerun that skips them still shows what they cost."""
@@ -108,7 +123,7 @@ def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | Non
         raise ScanFailed(res.error, exit_status=res.exit_status, log_tail=res.log_tail)
     batch_s = (prev or {}).get("batch_s", 0.0) + time.perf_counter() - t0
     return {"wall_s": compute_seconds(ws, spec.stages()), "batch_s": round(batch_s, 3),
-            "exit_status": 0, **read_metrics(ws)}
+            "exit_status": 0, **read_metrics(ws), **read_verdict(ws)}
 
 
 def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
@@ -125,7 +140,8 @@ def submit_scan(client, scan: ScanSpec, root: Path, retries: int) -> list:
 
 def _row(scan: ScanSpec, root: Path, future) -> dict:
     row = {"name": scan.name, "workspace": str(root / scan.name), "status": "done",
-           "ate_rmse_m": None, "f1_pct": None, "wall_s": None, "batch_s": None,
+           "ate_rmse_m": None, "f1_pct": None, "verdict": None, "verdict_reason": "",
+           "flagged_frames": [], "wall_s": None, "batch_s": None,
            "exit_status": None, "error": "", "log_tail": []}
     if future.status == "finished":
         row.update(future.result())
@@ -205,12 +221,14 @@ def summary_markdown(rows: list[dict], wall_s: float) -> str:
     lines = [f"# Batch summary\n\n{sum(r['status'] == 'done' for r in rows)} of {len(rows)} "
              f"scans done in {wall_s:.1f} s. Time is the compute time of the scan's stages "
              "(from its manifest, also when a rerun skipped them).\n",
-             "| scan | status | ATE RMSE (cm) | F1 (%) | time (s) | error |",
-             "|---|---|---:|---:|---:|---|"]
+             "| scan | status | verdict | ATE RMSE (cm) | F1 (%) | time (s) | error |",
+             "|---|---|---|---:|---:|---:|---|"]
     for r in rows:
         err = r["error"].replace("|", "\\|")
-        lines.append(f"| {r['name']} | {r['status']} | {_fmt(r['ate_rmse_m'], 100)} | "
-                     f"{_fmt(r['f1_pct'])} | {_fmt(r['wall_s'], digits=1)} | {err} |")
+        lines.append(f"| {r['name']} | {r['status']} | {r.get('verdict') or ''} | "
+                     f"{_fmt(r['ate_rmse_m'], 100)} | {_fmt(r['f1_pct'])} | "
+                     f"{_fmt(r['wall_s'], digits=1)} | {err} |")
+    lines += _to_look_at(rows)
     for r in rows:
         if r["status"] != "done" and r.get("log_tail"):
             how = "" if r.get("exit_status") is None else f", {describe_exit(r['exit_status'])}"
@@ -219,10 +237,27 @@ def summary_markdown(rows: list[dict], wall_s: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _to_look_at(rows: list[dict]) -> list[str]:
+    """Markdown lines naming the scans whose verdict is failed, then suspect, with the reason and
+    the flagged frames (the first 20)."""
+    bad = [r for v in ("failed", "suspect") for r in rows if r.get("verdict") == v]
+    if not bad:
+        return []
+    lines = ["", f"## Scans to look at ({len(bad)} of {len(rows)})", ""]
+    for r in bad:
+        ids = r.get("flagged_frames") or []
+        more = f", ... ({len(ids)} in all)" if len(ids) > 20 else ""
+        lines.append(f"- **{r['name']}** ({r['verdict']}): {r['verdict_reason']}; frames "
+                     f"{', '.join(str(i) for i in ids[:20])}{more}")
+    return lines
+
+
 def write_summary(root: Path, rows: list[dict], wall_s: float) -> None:
     """``ROOT/batch_summary.json`` and ``.md``, written atomically."""
     data = {"scans": rows, "wall_s": round(wall_s, 3),
             "done": sum(r["status"] == "done" for r in rows),
-            "failed": sum(r["status"] != "done" for r in rows)}
+            "failed": sum(r["status"] != "done" for r in rows),
+            "verdicts": {v: sum(r.get("verdict") == v for r in rows)
+                         for v in ("ok", "suspect", "failed")}}
     atomic_write_text(root / "batch_summary.json", json.dumps(data, indent=2) + "\n")
     atomic_write_text(root / "batch_summary.md", summary_markdown(rows, wall_s))

@@ -25,7 +25,7 @@ from pipeline.workspace import ARTIFACTS  # noqa: E402
 
 __all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_mesh_errors",
            "plot_refine_losses", "plot_texture_preview", "plot_curves", "write_report",
-           "metric_rows", "write_outputs", "headline"]
+           "metric_rows", "write_outputs", "headline", "verdict_text"]
 
 _AXES = "xyz"
 _DPI = 110
@@ -260,8 +260,21 @@ def _sections(metrics: dict) -> list[tuple[str, list[tuple[str, str]]]]:
     return ([("summary", top)] if top else []) + out
 
 
+def verdict_text(health: dict | None) -> str | None:
+    """'suspect: 3 of 30 frames flagged (low_depth 3); frames 4, 5, 6' from the slam stage's
+    scan verdict (``metrics["health"]``), None without one."""
+    if not health:
+        return None
+    ids = health.get("flagged_frames") or []
+    shown = ", ".join(str(i) for i in ids[:30]) + (f", ... ({len(ids)} in all)"
+                                                    if len(ids) > 30 else "")
+    return f"{health['verdict']}: {health['reason']}" + (f"; frames {shown}" if ids else "")
+
+
 def _markdown(metrics: dict, plots: Sequence[Path], title: str) -> str:
     lines = [f"# {title}", ""]
+    if verdict_text(metrics.get("health")):
+        lines += [f"**Scan verdict: {verdict_text(metrics['health'])}**", ""]
     if metrics.get("warnings"):
         lines += ["## warnings", ""] + [f"- **warning:** {w}" for w in metrics["warnings"]] + [""]
     for name, rows in _sections(metrics):
@@ -284,6 +297,9 @@ def _html(metrics: dict, plots: Sequence[Path], title: str) -> str:
     e = html.escape
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{e(title)}</title>"
              f"<style>{_CSS}</style></head><body><h1>{e(title)}</h1>"]
+    if verdict_text(metrics.get("health")):
+        parts.append(f"<p class='verdict'><b>Scan verdict: {e(verdict_text(metrics['health']))}"
+                     "</b></p>")
     if metrics.get("warnings"):
         items = "".join(f"<li><b>warning:</b> {e(w)}</li>" for w in metrics["warnings"])
         parts.append(f"<h2>warnings</h2><ul class='warn'>{items}</ul>")
@@ -382,4 +398,6 @@ def headline(metrics: dict) -> str:
     rend = metrics.get("rendering") or {}
     if rend.get("depth_l1_cm") is not None:
         parts.append(f"depth L1 {rend['depth_l1_cm']:.2f} cm, PSNR {rend['psnr_db']:.2f} dB")
+    if (metrics.get("health") or {}).get("verdict"):
+        parts.append(f"scan verdict {metrics['health']['verdict']}")
     return "; ".join(parts) or "no metrics (no ground truth given)"

@@ -289,6 +289,38 @@ class SlamConfig:
 
 
 @dataclass(frozen=True)
+class HealthConfig:
+    """Thresholds of the per-frame health flags and the scan verdict (:mod:`spslam.health`); not
+    the paper's (it has none). Chosen on generated scenes, see the README ("Scan verdict")."""
+
+    min_depth_fraction: Fraction = 0.3
+    """Flag ``low_depth``: under this fraction of the frame's pixels have depth within
+    [volume.min_depth, volume.max_depth]."""
+    loss_ratio: Pos = 3.0
+    """Flag ``loss_spike``: tracking loss above this many times the running median."""
+    loss_window: PosInt = 20
+    """The running median is over the last this many tracked frames' losses."""
+    loss_min_history: PosInt = 5
+    """No ``loss_spike`` flag before this many tracked frames have a loss."""
+    jump_m: Pos = 0.025
+    """Flag ``pose_jump``: tracking moved the pose more than this (metres) from the
+    constant-velocity prediction it started from."""
+    jump_deg: Pos = 1.2
+    """Flag ``pose_jump``: or turned it more than this (degrees)."""
+    min_map_hit: Fraction = 0.8
+    """Flag ``off_map``: under this fraction of the frame's depth points, placed with the tracked
+    pose, lie in allocated voxels of the map so far."""
+    hit_stride: PosInt = 8
+    """The ``off_map`` measure uses every this-many-th pixel per axis."""
+    suspect_frames: NonNegInt = 1
+    """Verdict ``suspect`` when at least this many frames are flagged."""
+    failed_fraction: Fraction = 0.25
+    """Verdict ``failed`` when at least this fraction of the frames are flagged..."""
+    failed_run: PosInt = 10
+    """... or this many consecutive frames."""
+
+
+@dataclass(frozen=True)
 class IngestConfig:
     format: Literal["auto", "tum", "replica", "scannet", "7scenes", "neuralrgbd", "redwood", "rosbag"] = "auto"
     """Source layout: auto, tum, replica, scannet, 7scenes, neuralrgbd, redwood, rosbag."""
@@ -448,6 +480,7 @@ class Config:
     pixeldb: PixelDBConfig = field(default_factory=PixelDBConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    health: HealthConfig = field(default_factory=HealthConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
     texture: TextureConfig = field(default_factory=TextureConfig)

@@ -12,6 +12,10 @@ For every frame ``k``:
 4. **Mapping** every ``mapping.every`` frames (and on frame 0, with ``mapping.iters_first``
    iterations): select frames (:mod:`spslam.selection`) and optimise the scene and their poses
    (:mod:`spslam.mapping`).
+5. **Health.** Each frame's valid-depth fraction, tracking loss against the running median, pose
+   jump from the tracking start and fraction of its depth points on the map built so far are
+   recorded and flagged against ``health.*`` (:mod:`spslam.health`); :meth:`SpSlam.verdict`
+   judges the scan. The running statistics come from the per-frame stats, part of the state.
 
 All randomness comes from one CPU generator seeded with ``cfg.seed``; its state is part of the
 state dict, so a resumed run continues the same random sequence and, on the CPU with
@@ -30,6 +34,8 @@ from spslam.config import Config
 from spslam.encoder import load_encoder, load_prior_decoder
 from spslam.field import SceneField
 from spslam.geometry import matrix_to_pose7, pose7_to_matrix
+from spslam.health import FrameHealth, ScanVerdict, depth_fraction, loss_ratio, map_hit, \
+    pose_jump, scan_verdict
 from spslam.mapping import map_step
 from spslam.pixeldb import PixelDB
 from spslam.selection import covisibility, select_frames, select_keyframes
@@ -55,6 +61,17 @@ class FrameStats:
     """The frame had no valid depth (``slam.min_depth_fraction``): not tracked, not mapped."""
     frame_ms: float = 0.0
     """Wall time of the whole step: tracking, encoding, pixel database, selection, mapping."""
+    depth_fraction: float = float("nan")
+    loss_ratio: float = float("nan")
+    jump_m: float = float("nan")
+    jump_deg: float = float("nan")
+    map_hit: float = float("nan")
+    """The health measures (:class:`spslam.health.FrameHealth`)."""
+    flags: str = ""
+    """The health flags this frame raised, ';'-separated names (empty: none)."""
+
+    def flag_list(self) -> list[str]:
+        return self.flags.split(";") if self.flags else []
 
 
 class SpSlam:
@@ -110,11 +127,15 @@ class SpSlam:
         t_step = time.perf_counter()
         rgb = rgb.to(self.device)
         depth = depth.to(self.device, torch.float32)
-        if not self.has_depth(depth):
-            return self._skip_frame(k, rgb, depth, gt_pose)
+        v = self.cfg.volume
+        dfrac = depth_fraction(depth, v.min_depth, v.max_depth)
+        if dfrac < self.cfg.slam.min_depth_fraction:
+            return self._skip_frame(k, rgb, depth, gt_pose, FrameHealth(dfrac))
         t0 = time.perf_counter()
-        pose, loss, iters = self._track(k, rgb, depth, gt_pose)
+        pose, loss, iters, start = self._track(k, rgb, depth, gt_pose)
         track_ms = (time.perf_counter() - t0) * 1e3
+        with self.timers.section("health"):
+            health = self._health(depth, pose, loss, start, dfrac)
         self.poses = torch.cat([self.poses, pose[None].to(self.poses)])
         if self.held_out(k):  # tracked only: an empty pixel-database entry, nothing fused
             self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
@@ -130,18 +151,37 @@ class SpSlam:
         map_iters, map_loss = self._map(k)
         t2 = time.perf_counter()
         stats = FrameStats(k, loss, iters, track_ms, map_iters, (t2 - t1) * 1e3, map_loss,
-                           self.field.volume.num_voxels, frame_ms=(t2 - t_step) * 1e3)
+                           self.field.volume.num_voxels, frame_ms=(t2 - t_step) * 1e3,
+                           **self._health_fields(health))
         self.stats.append(stats)
         return stats
 
     def has_depth(self, depth: Tensor) -> bool:
         """Whether (H, W) ``depth`` has enough valid pixels to track and map the frame."""
         v = self.cfg.volume
-        valid = (depth >= v.min_depth) & (depth <= v.max_depth)
-        return float(valid.float().mean()) >= self.cfg.slam.min_depth_fraction
+        return depth_fraction(depth, v.min_depth, v.max_depth) >= self.cfg.slam.min_depth_fraction
 
-    def _skip_frame(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None
-                    ) -> FrameStats:
+    def _health(self, depth: Tensor, pose: Tensor, loss: float, start: Tensor | None,
+                dfrac: float) -> FrameHealth:
+        """The health measures of a tracked frame, before it enters the map."""
+        hc, v = self.cfg.health, self.cfg.volume
+        h = FrameHealth(dfrac, loss_ratio(loss, [s.track_loss for s in self.stats],
+                                          hc.loss_window, hc.loss_min_history))
+        if start is not None:
+            h.jump_m, h.jump_deg = pose_jump(start, pose)
+        h.map_hit = map_hit(self.field.volume, depth, self.K, pose, v.min_depth, v.max_depth,
+                            hc.hit_stride)
+        return h
+
+    def _health_fields(self, health: FrameHealth) -> dict:
+        return {**vars(health), "flags": ";".join(health.flags(self.cfg.health))}
+
+    def verdict(self) -> ScanVerdict:
+        """The scan verdict over the frames so far (:func:`spslam.health.scan_verdict`)."""
+        return scan_verdict([s.flag_list() for s in self.stats], self.cfg.health)
+
+    def _skip_frame(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None,
+                    health: FrameHealth) -> FrameStats:
         """Frame k without valid depth: the predicted (or ground-truth) pose, an empty pixel-
         database entry, no fusion, no mapping."""
         tc = self.cfg.tracking
@@ -156,7 +196,8 @@ class SpSlam:
         self._add_covis_points(k)
         self.skipped.append(k)
         stats = FrameStats(k, float("nan"), 0, 0.0, 0, 0.0, float("nan"),
-                           self.field.volume.num_voxels, no_depth=True)
+                           self.field.volume.num_voxels, no_depth=True,
+                           **self._health_fields(health))
         self.stats.append(stats)
         return stats
 
@@ -166,19 +207,23 @@ class SpSlam:
         return every > 0 and (k + 1) % every == 0
 
     def _track(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None):
+        """(pose (7,), loss, iterations, the constant-velocity prediction tracking started from,
+        or None without one: frame 0, frame 1, const_velocity off, tracking disabled)."""
         tc = self.cfg.tracking
         if not tc.enabled:
             if gt_pose is None:
                 raise ValueError(f"frame {k}: tracking is disabled but the frame has no pose")
-            return matrix_to_pose7(gt_pose.to(self.device, torch.float64)).float(), float("nan"), 0
+            pose = matrix_to_pose7(gt_pose.to(self.device, torch.float64)).float()
+            return pose, float("nan"), 0, None
         if k == 0:
-            return torch.tensor(IDENTITY7, device=self.device), float("nan"), 0
-        init, iters = self.poses[k - 1], max(tc.iters, tc.iters_no_velocity)
+            return torch.tensor(IDENTITY7, device=self.device), float("nan"), 0, None
+        init, iters, predicted = self.poses[k - 1], max(tc.iters, tc.iters_no_velocity), False
         if tc.const_velocity and k >= 2:
             init, iters = constant_velocity(self.poses[k - 2], self.poses[k - 1]), tc.iters
+            predicted = True
         res = track_frame(self.field, rgb.float() / 255.0, depth, self.K, init, self.cfg, self.gen,
                           iters=iters, timers=self.timers)
-        return res.pose, res.loss, len(res.losses)
+        return res.pose, res.loss, len(res.losses), init if predicted else None
 
     def _add_covis_points(self, k: int) -> None:
         s = self.cfg.mapping.covis_samples

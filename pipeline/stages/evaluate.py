@@ -7,8 +7,9 @@ and returns plain data):
   else the slam one; the mesh is the mesh stage's when done; the ground truth defaults to what
   the scan carries (its poses; the mesh its source names, e.g. ``synth``'s ``mesh.ply``). The
   ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
-  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and ``frames.csv``; rendering metrics
-  from the slam model on held-out frames. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
+  scan's frames by timestamp, else the scan's). Run metrics come from the manifest and
+  ``frames.csv``; rendering metrics from the slam model on held-out frames; ``health`` is the
+  slam stage's scan verdict (no ground truth needed), at the top of the report too. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 
@@ -392,6 +393,7 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
             metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
         metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
+        metrics["health"] = ws.read_manifest()["stages"]["slam"].get("result", {}).get("health")
         metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info)
         report.write_outputs(tmp, metrics, rows)
         write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))

@@ -1,6 +1,10 @@
 """Stage ``slam``: ``WS/ingest/scan.mcap`` -> trajectory, scene model, pixel database, per-frame
 stats and an MCAP of the estimated poses.
 
+``frames.csv`` has one row per frame: costs, the health measures and their ``flags``
+(';'-separated reasons, :mod:`spslam.health`); the summary's ``health`` is the scan verdict (ok /
+suspect / failed, the reason, the flagged frame ids), logged at the end of the stage.
+
 Every ``slam.checkpoint_every`` frames the whole SLAM state is saved atomically under
 ``WS/checkpoints/slam/<key>/``; a rerun after a crash resumes from the newest complete checkpoint
 (a damaged one is skipped with a warning). Checkpoints are keyed by the stage key, so a changed
@@ -32,7 +36,7 @@ from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError, file_sha256
 from spslam.slam import SpSlam
 
 SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
-                 "tracking", "pixeldb", "mapping", "slam")
+                 "tracking", "pixeldb", "mapping", "slam", "health")
 
 
 @dataclass(frozen=True)
@@ -151,6 +155,7 @@ def _summary(slam: SpSlam) -> dict:
         "steady_fps": _steady_fps([s.frame_ms for s in st]),
         "profile_ms_per_frame": {k: v["ms_per_frame"]
                                  for k, v in slam.timers.summary(len(st)).items()},
+        "health": slam.verdict().as_dict(),
     }
 
 
@@ -166,6 +171,12 @@ def _per_hundred(ms: list[float]) -> list[float]:
     """Mean wall ms per frame over each block of 100 frames (the last block may be shorter):
     whether the cost per frame stays flat over a long scan."""
     return [round(float(np.mean(ms[i:i + 100])), 1) for i in range(0, len(ms), 100)]
+
+
+def _ids_text(ids: list[int], most: int = 20) -> str:
+    """'3, 4, 9' (the first ``most`` ids, then '... (N in all)')."""
+    text = ", ".join(str(i) for i in ids[:most])
+    return text + (f", ... ({len(ids)} in all)" if len(ids) > most else "")
 
 
 def run(ws: Workspace, cfg: Config, force: bool = False,
@@ -200,4 +211,9 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
             f"model {summary.get('model_mb')} MB, "
             f"tracking {summary.get('track_ms_per_iter')} ms/it, "
             f"mapping {summary.get('map_ms_per_iter')} ms/it")
+    health = summary.get("health")
+    if health:
+        log(f"slam: verdict {health['verdict']}: {health['reason']}"
+            + (f"; frames {_ids_text(health['flagged_frames'])}" if health["flagged_frames"]
+               else ""))
     return SlamResult(outcome.out_dir, summary.get("frames", 0), outcome.skipped, summary)

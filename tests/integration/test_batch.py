@@ -47,6 +47,12 @@ def test_batch_isolates_a_failure_and_rerun_does_no_work(tmp_path, capsys):
     assert rows["a"]["f1_pct"] is not None  # synth's mesh.ply: ground truth the source carries
     assert rows["c"]["exit_status"] == 2 and rows["c"]["log_tail"]  # the child's CLI error exit
     assert rows["b"]["ate_rmse_m"] is None  # no eval stage in b's range
+    for n in "ab":  # the verdict needs no eval stage: it is the slam stage's
+        health = _stages(root / n)["slam"]["result"]["health"]
+        assert rows[n]["verdict"] == health["verdict"] in ("ok", "suspect", "failed")
+        assert rows[n]["flagged_frames"] == health["flagged_frames"]
+    assert rows["c"]["verdict"] is None
+    assert sum(summary["verdicts"].values()) == 2
     md = (root / "batch_summary.md").read_text()
     assert "| c | failed |" in md and "cannot decode image" in md
     assert "2 done" in out

@@ -124,3 +124,30 @@ def test_walltime_parsing():
     assert lifetime_args("00:03:00") == []
     with pytest.raises(BatchError, match="walltime"):
         walltime_seconds("two hours")
+
+
+def test_batch_summary_lists_the_scans_to_look_at(tmp_path):
+    import json
+
+    from pipeline.batch import write_summary
+
+    def row(name, verdict, reason="", frames=(), status="done"):
+        return {"name": name, "status": status, "ate_rmse_m": None, "f1_pct": None,
+                "verdict": verdict, "verdict_reason": reason, "flagged_frames": list(frames),
+                "wall_s": 1.0, "error": "", "log_tail": []}
+
+    rows = [row("a", "ok", "no frame of 9 flagged"),
+            row("b", "suspect", "1 of 9 frames flagged (off_map 1)", [4]),
+            row("c", None, status="failed"),
+            row("d", "failed", "30 of 40 frames flagged (loss_spike 30)", range(10, 40))]
+    write_summary(tmp_path, rows, 3.0)
+    data = json.loads((tmp_path / "batch_summary.json").read_text())
+    assert data["verdicts"] == {"ok": 1, "suspect": 1, "failed": 1}
+    md = (tmp_path / "batch_summary.md").read_text()
+    assert "| a | done | ok |" in md and "| c | failed |  |" in md
+    look = md.split("## Scans to look at (2 of 4)\n\n")[1].splitlines()
+    assert look[0].startswith("- **d** (failed): 30 of 40 frames flagged (loss_spike 30); "
+                              "frames 10, 11,") and look[0].endswith("29, ... (30 in all)")
+    assert look[1] == "- **b** (suspect): 1 of 9 frames flagged (off_map 1); frames 4"
+    write_summary(tmp_path, rows[:1], 1.0)
+    assert "Scans to look at" not in (tmp_path / "batch_summary.md").read_text()

@@ -77,3 +77,26 @@ def test_summary_rows_have_units_and_skip_missing():
     rows = dict(summary_rows({"ate": {"rmse": 0.0123, "max": 0.05}, "reconstruction": None,
                               "run": {"average_fps": 1.5, "peak_gpu_mb": None}}))
     assert rows == {"ATE RMSE [cm]": "1.23", "ATE max [cm]": "5", "average fps [frames/s]": "1.5"}
+
+
+def test_verdict_at_the_top_of_the_report_and_in_the_headline(tmp_path):
+    from pipeline.report import headline, verdict_text
+
+    health = {"verdict": "suspect", "reason": "2 of 40 frames flagged (off_map 2)",
+              "flagged_frames": [7, 8], "counts": {"off_map": 2}}
+    text = verdict_text(health)
+    assert text == "suspect: 2 of 40 frames flagged (off_map 2); frames 7, 8"
+    assert verdict_text(None) is None
+    many = dict(health, flagged_frames=list(range(40)))
+    assert verdict_text(many).endswith("frames 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, "
+                                       "15, 16, 17, 18, 19, 20, 21, 22, 23, 24, 25, 26, 27, 28, "
+                                       "29, ... (40 in all)")
+    md, page = write_report(tmp_path, {"health": health, "ate": {"rmse": 0.01}}, [])
+    lines = md.read_text().splitlines()
+    assert lines[2] == f"**Scan verdict: {text}**"  # under the title, before every table
+    assert "| verdict | suspect |" in md.read_text() and "| counts.off_map | 2 |" in md.read_text()
+    page_text = page.read_text()
+    assert page_text.index("Scan verdict: suspect") < page_text.index("<h2>")
+    assert headline({"health": health}) == "scan verdict suspect"
+    md, _ = write_report(tmp_path, {"ate": {"rmse": 0.01}}, [])
+    assert "verdict" not in md.read_text()

@@ -1,0 +1,155 @@
+"""Per-frame health of the SLAM loop and a verdict on the whole scan, without ground truth.
+
+Every tracked frame gets four measures (:class:`FrameHealth`), each compared with a threshold of
+:class:`spslam.config.HealthConfig`; a frame over a threshold is flagged with the reason's name:
+
+- ``low_depth``: the fraction of its pixels with depth in [volume.min_depth, volume.max_depth]
+  is under ``min_depth_fraction`` (a frame without any usable depth, skipped by the loop, is
+  flagged so too);
+- ``loss_spike``: its tracking loss over the median of the last ``loss_window`` tracked frames'
+  losses is above ``loss_ratio`` (the frame does not fit the map where the tracker left it);
+- ``pose_jump``: the tracked pose moved more than ``jump_m`` metres or ``jump_deg`` degrees away
+  from the constant-velocity prediction it started from (not measured without one: frame 1,
+  whose start is frame 0's pose, or with ``tracking.const_velocity`` off);
+- ``off_map``: under ``min_map_hit`` of its depth pixels (every ``hit_stride``-th per axis),
+  placed with the tracked pose, land in allocated voxels of the map built so far.
+
+The verdict (:func:`scan_verdict`) is ``failed`` when at least ``failed_fraction`` of the frames
+or ``failed_run`` consecutive frames are flagged, ``suspect`` when at least ``suspect_frames``
+are, else ``ok``; it names the reasons and the flagged frames.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from spslam.config import HealthConfig
+from spslam.geometry import backproject, pose7_to_matrix
+
+REASONS = ("low_depth", "loss_spike", "pose_jump", "off_map")
+
+
+@dataclass
+class FrameHealth:
+    """The measures of one frame (NaN where not measured: frame 0, a skipped frame, tracking
+    disabled, too little loss history)."""
+
+    depth_fraction: float = math.nan
+    loss_ratio: float = math.nan
+    jump_m: float = math.nan
+    jump_deg: float = math.nan
+    map_hit: float = math.nan
+
+    def flags(self, hc: HealthConfig) -> list[str]:
+        """The names (of :data:`REASONS`, in that order) of the thresholds this frame breaks; a
+        NaN measure breaks none."""
+        out = []
+        if self.depth_fraction < hc.min_depth_fraction:
+            out.append("low_depth")
+        if self.loss_ratio > hc.loss_ratio:
+            out.append("loss_spike")
+        if self.jump_m > hc.jump_m or self.jump_deg > hc.jump_deg:
+            out.append("pose_jump")
+        if self.map_hit < hc.min_map_hit:
+            out.append("off_map")
+        return out
+
+
+def depth_fraction(depth: Tensor, min_depth: float, max_depth: float) -> float:
+    """Fraction of the (H, W) depth's pixels within [min_depth, max_depth] (0 for no pixels)."""
+    if depth.numel() == 0:
+        return 0.0
+    valid = (depth >= min_depth) & (depth <= max_depth)
+    return float(valid.float().mean())
+
+
+def loss_ratio(loss: float, history: list[float], window: int, min_history: int) -> float:
+    """``loss`` over the median of the last ``window`` finite losses of ``history``; NaN with
+    fewer than ``min_history`` of them, a non-finite loss or a zero median."""
+    past = [x for x in history if math.isfinite(x)][-window:]
+    if len(past) < max(min_history, 1) or not math.isfinite(loss):
+        return math.nan
+    med = float(torch.tensor(past, dtype=torch.float64).median())
+    return loss / med if med > 0 else math.nan
+
+
+def pose_jump(start: Tensor, pose: Tensor) -> tuple[float, float]:
+    """(metres, degrees) between two (7,) poses: the distance of the camera centres and the
+    angle of the relative rotation."""
+    a, b = pose7_to_matrix(start.detach().double()), pose7_to_matrix(pose.detach().double())
+    metres = float((a[:3, 3] - b[:3, 3]).norm())
+    cos = ((a[:3, :3].T @ b[:3, :3]).trace() - 1.0) / 2.0
+    return metres, math.degrees(math.acos(float(cos.clamp(-1.0, 1.0))))
+
+
+def map_hit(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
+            max_depth: float, stride: int) -> float:
+    """Fraction of the depth's valid pixels (every ``stride``-th per axis), back-projected with
+    ``pose`` (7,), that lie in allocated voxels of ``volume`` (all 8 corners allocated); NaN when
+    the volume is empty or no pixel is valid.
+
+    Args:
+        volume: :class:`spslam.volume.SparseVolume`; depth: (H, W) metres; K: (3, 3).
+    """
+    if volume.num_voxels == 0:
+        return math.nan
+    Ks = K.detach().clone().float()
+    Ks[:2] /= stride  # pixel centres at integers: u = stride * u_s
+    pts, _ = backproject(depth[::stride, ::stride].float(), Ks, pose.detach().float(),
+                         min_depth, max_depth)
+    if pts.shape[0] == 0:
+        return math.nan
+    with torch.no_grad():
+        _, _, valid = volume.query_valid(pts.to(volume.embeddings.device))
+    return float(valid.float().mean())
+
+
+@dataclass
+class ScanVerdict:
+    """The scan-level verdict (plain data through :meth:`as_dict`)."""
+
+    verdict: str
+    """ok, suspect or failed."""
+    reason: str
+    flagged_frames: list[int] = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    """Flagged frames per reason."""
+
+    def as_dict(self) -> dict:
+        return {"verdict": self.verdict, "reason": self.reason,
+                "flagged_frames": list(self.flagged_frames), "counts": dict(self.counts)}
+
+
+def _longest_run(frames: list[int]) -> tuple[int, int]:
+    """(length, first frame) of the longest run of consecutive ids in sorted ``frames``."""
+    best, start, run, first = 0, -1, 0, -1
+    for i, f in enumerate(frames):
+        run, first = (run + 1, first) if i and f == frames[i - 1] + 1 else (1, f)
+        if run > best:
+            best, start = run, first
+    return best, start
+
+
+def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
+    """The verdict over the scan's frames, given each frame's flags (index = frame id)."""
+    n = len(frame_flags)
+    flagged = [k for k, f in enumerate(frame_flags) if f]
+    counts = {r: sum(r in f for f in frame_flags) for r in REASONS}
+    counts = {r: c for r, c in counts.items() if c}
+    if not flagged:
+        return ScanVerdict("ok", f"no frame of {n} flagged")
+    what = ", ".join(f"{r} {c}" for r, c in counts.items())
+    reason = f"{len(flagged)} of {n} frames flagged ({what})"
+    run, first = _longest_run(flagged)
+    if run >= hc.failed_run:
+        return ScanVerdict("failed", f"{reason}; {run} in a row from frame {first}", flagged,
+                           counts)
+    if len(flagged) >= hc.failed_fraction * n:
+        return ScanVerdict("failed", f"{reason}: at least {hc.failed_fraction:.0%} of the scan",
+                           flagged, counts)
+    verdict = "suspect" if len(flagged) >= hc.suspect_frames else "ok"
+    return ScanVerdict(verdict, reason, flagged, counts)
