@@ -7,7 +7,14 @@ It prints, per run, the largest loss ratio, pose jump (cm, deg) and smallest val
 and map hit over the frames that are not corrupted, the same over the corrupted ones, the flagged
 frames and the verdict: what ``health.*`` thresholds are chosen from (README, "Scan verdict").
 
-    python bench/bench_health.py --seeds 0,1 --frames 30 --width 160 --height 120
+The README's numbers (seed 0 to choose the thresholds, seeds 1 and 2 to check them):
+
+    python bench/bench_health.py --seeds 0 --kinds none,swap,drop,blank $LIGHT
+    python bench/bench_health.py --seeds 1,2 --kinds none,swap,drop $LIGHT
+
+with LIGHT="--set mapping.iters_first=100 --set tracking.pixels=512 --set mapping.pixels=1024
+--set pixeldb.per_frame=3000 --set tracking.iters_no_velocity=40" (the settings of
+tests/integration/test_scan_verdict.py).
 """
 
 from __future__ import annotations

@@ -82,6 +82,20 @@ def _assert_same_result(ws_a: Path, ws_b: Path) -> None:
     assert ma.keys() == mb.keys()
     for k in ma:
         assert torch.equal(ma[k], mb[k]), k
+    # the per-frame stats but the timings: the health measures and flags use running statistics
+    # that the state dict carries across the resume
+    rows_a, rows_b = (_untimed_rows(ws / "slam" / "frames.csv") for ws in (ws_a, ws_b))
+    assert rows_a == rows_b and "flags" in rows_a[0] and "loss_ratio" in rows_a[0]
+    ha, hb = (json.loads((ws / "manifest.json").read_text())["stages"]["slam"]["result"]["health"]
+              for ws in (ws_a, ws_b))
+    assert ha == hb
+
+
+def _untimed_rows(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, newline="") as f:
+        return [{k: v for k, v in r.items() if not k.endswith("_ms")} for r in csv.DictReader(f)]
 
 
 def _killed_after_two_checkpoints(tmp_path, capsys, frames: int) -> tuple[Path, Path]:
