@@ -9,7 +9,8 @@ and returns plain data):
   ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
   scan's frames by timestamp, else the scan's). Run metrics come from the manifest and
   ``frames.csv``; rendering metrics from the slam model on held-out frames; ``health`` is the
-  slam stage's scan verdict (no ground truth needed), at the top of the report too. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
+  slam stage's scan verdict (no ground truth needed), at the top of the report too. Outputs go
+  to ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 

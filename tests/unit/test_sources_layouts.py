@@ -192,7 +192,8 @@ def test_7scenes_jpeg_colour(tmp_path):
     assert detect_format(root) == "7scenes"
     seq = open_source(root)
     frames = list(seq.frames())
-    assert [f.color_path.name for f in frames] == ["frame-000003.color.jpg", "frame-000004.color.jpg"]
+    assert [f.color_path.name for f in frames] == ["frame-000003.color.jpg",
+                                                   "frame-000004.color.jpg"]
     got, data = read_color(frames[0], seq)
     want = cv2.cvtColor(cv2.imread(str(frames[0].color_path)), cv2.COLOR_BGR2RGB)
     assert np.array_equal(got, want) and data == frames[0].color_path.read_bytes()
@@ -208,7 +209,8 @@ def test_7scenes_depth_without_any_colour(tmp_path):
     for k in (0, 1):
         write_image(tmp_path / f"frame-{k:06d}.depth.png", depth=True, seed=k)
     (tmp_path / "frame-000000.color.bmp").write_bytes(b"x")
-    with pytest.raises(InputError, match="neither frame-\\*.color.png nor frame-\\*.color.jpg") as info:
+    with pytest.raises(InputError,
+                       match="neither frame-\\*.color.png nor frame-\\*.color.jpg") as info:
         open_source(tmp_path, fmt="7scenes")
     assert info.value.path == str(tmp_path)
 
