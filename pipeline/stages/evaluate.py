@@ -40,7 +40,7 @@ from pipeline.models import load_field, read_mesh
 from pipeline.provenance import provenance, write_provenance
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
-from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_file
+from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_file, sha256_json
 from spslam.config import Config, EvalConfig, to_dict
 from spslam.metrics import associate, ate, rpe
 from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics, sample_surface
@@ -370,8 +370,10 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
     mesh = _done_artifact(ws, "mesh", "mesh")
     scan = _done_artifact(ws, "ingest", "scan")
     user, gt_mesh_from = _ground_truth_files(scan[0], mesh is not None, gt_traj, gt_mesh, log)
+    # the verdict is the slam stage's result: new verdict rules with the same frames.csv rerun eval
+    health = ws.read_manifest()["stages"]["slam"].get("result", {}).get("health")
     inputs = {"trajectory": est[1], "model": model[1], "stats": stats[1], "scan": scan[1],
-              "mesh": mesh[1] if mesh else None,
+              "mesh": mesh[1] if mesh else None, "health": sha256_json(health),
               **{k: sha256_file(p) for k, p in user.items()}}
     full = to_dict(cfg)
     scfg = {k: full[k] for k in EVAL_SECTIONS}
@@ -394,7 +396,7 @@ def run(ws: Workspace, cfg: Config, gt_traj: Path | None = None, gt_mesh: Path |
             metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
         metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
-        metrics["health"] = ws.read_manifest()["stages"]["slam"].get("result", {}).get("health")
+        metrics["health"] = health
         metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info)
         report.write_outputs(tmp, metrics, rows)
         write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))

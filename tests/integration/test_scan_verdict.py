@@ -131,3 +131,11 @@ def test_blank_depth_flagged_in_frames_csv_summary_and_report(tmp_path, capsys):
     assert "**Scan verdict: suspect: 3 of 20 frames flagged (low_depth 3); frames 10, 11, 12**" \
         in report
     assert "Scan verdict: suspect" in (ws / "eval" / "report.html").read_text()
+    # stricter verdict rules: the same frames.csv, a new verdict, and eval follows it
+    code, out, err = run_cli(capsys, "slam", ws, *sets, "--set", "health.failed_fraction=0.1")
+    assert code == 0 and "up to date" not in out, err
+    assert "slam: verdict failed: 3 of 20 frames flagged (low_depth 3): at least 10% of the " \
+        "scan" in out
+    code, out, err = run_cli(capsys, "eval", ws, "--set", "health.failed_fraction=0.1")
+    assert code == 0 and "up to date" not in out, err
+    assert json.loads((ws / "eval" / "metrics.json").read_text())["health"]["verdict"] == "failed"
