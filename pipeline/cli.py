@@ -290,6 +290,31 @@ def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, fmt, stride, first, en
         click.echo(f"run: report at {workspace.artifact('eval', 'report_html')}")
 
 
+@cli.command("export")
+@click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--format", "fmt", required=True,
+              type=click.Choice(("colmap", "nerfstudio", "open3d", "ply")),
+              help="colmap: text model + images; nerfstudio: transforms.json + images, depth and "
+                   "a point cloud; open3d: PinholeCameraTrajectory JSON + colour and depth; "
+                   "ply: fused point cloud.")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Output folder, replaced atomically (default: WS/export/FORMAT).")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Export every N-th frame.")
+@click.option("--voxel", type=click.FloatRange(min=0, min_open=True), default=0.01,
+              show_default=True, help="Voxel size of the fused point cloud, metres.")
+def export_cmd(ws: Path, fmt: str, out: Path | None, every: int, voxel: float) -> None:
+    """Export WS's final trajectory (refine's, else slam's) with its scan's frames for COLMAP,
+    nerfstudio or Open3D, or as a fused point cloud."""
+    from pipeline.export import ExportOptions, export
+
+    workspace = Workspace(ws)
+    workspace.require_existing()
+    cfg = resolve_config(workspace, None, ())
+    export(workspace, fmt, out, ExportOptions(every, voxel, cfg.volume.max_depth),
+           log=click.echo)
+
+
 @cli.command("pretrain-encoder")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Output weights file (.pt); NAME.json, NAME_loss.json and NAME_loss.png go "

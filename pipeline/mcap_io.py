@@ -8,7 +8,16 @@ as the message sequence number:
 - ``/camera/depth``: ``foxglove.RawImage`` 16UC1 in the source's depth units (bit-exact);
 - ``/camera/calibration``: ``foxglove.CameraCalibration`` (pinhole, no distortion);
 - ``/camera/pose_gt``: ``foxglove.PoseInFrame`` in frame ``world``, when ground truth exists;
-- ``/tf``: ``foxglove.FrameTransform`` world -> camera_gt, for the 3D panel.
+- ``/tf``: ``foxglove.FrameTransform`` world -> camera_gt and camera_gt -> camera (identity), when
+  ground truth exists, so Foxglove's 3D panel places the images at the ground-truth camera.
+
+The frames (:data:`FRAME_WORLD` and the rest): ``world`` is the ground-truth world; images and
+calibration are in ``camera``. A trajectory MCAP (:func:`write_trajectory_mcap`, the slam and
+refine stages' ``poses.mcap``) publishes world -> ``<stage>_world`` (the estimated world, aligned to
+the ground truth when the scan has it, else the identity) and ``<stage>_world`` ->
+``camera_<stage>``, and, for a scan without ground truth, ``camera_<stage>`` -> camera: every
+frame a message names is reachable in /tf from ``world`` once the scan and its trajectory MCAP are
+open together.
 
 Poses are camera-to-world in the OpenCV camera frame (x right, y down, z forward). A metadata record
 ``spslam.scan`` holds the source format, depth scale, invalid depth values, intrinsics, frame count
@@ -44,6 +53,10 @@ TOPIC_CALIB = "/camera/calibration"
 TOPIC_POSE_GT = "/camera/pose_gt"
 TOPIC_TF = "/tf"
 METADATA_NAME = "spslam.scan"
+POSES_METADATA_NAME = "spslam.poses"
+FRAME_WORLD = "world"
+FRAME_CAMERA = "camera"
+FRAME_CAMERA_GT = "camera_gt"
 FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_POSE_GT)
 DEPTH_ENCODINGS = ("16UC1", "mono16")
 
@@ -59,10 +72,13 @@ def _stamp(msg_time, t: float) -> None:
 
 def _pose_fields(target, T: np.ndarray) -> None:
     """Fill a foxglove Pose-like (position/orientation) from a 4x4 matrix."""
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x y z w
     target.position.x, target.position.y, target.position.z = (float(v) for v in T[:3, 3])
-    o = target.orientation
-    o.x, o.y, o.z, o.w = (float(v) for v in q)
+    _rotation_fields(target.orientation, T[:3, :3])
+
+
+def _rotation_fields(target, R: np.ndarray) -> None:
+    """Fill a foxglove Quaternion (x y z w) from a 3x3 rotation."""
+    target.x, target.y, target.z, target.w = (float(v) for v in Rotation.from_matrix(R).as_quat())
 
 
 def pose_matrix(position, orientation) -> np.ndarray:
@@ -89,41 +105,50 @@ class ScanWriter:
         h, w = depth.shape
         ns = int(round(t * 1e9))
         if jpeg is not None:
-            msg = CompressedImage(frame_id="camera", data=jpeg, format="jpeg")
+            msg = CompressedImage(frame_id=FRAME_CAMERA, data=jpeg, format="jpeg")
         else:
-            msg = RawImage(frame_id="camera", width=w, height=h, encoding="rgb8", step=w * 3,
+            msg = RawImage(frame_id=FRAME_CAMERA, width=w, height=h, encoding="rgb8", step=w * 3,
                            data=np.ascontiguousarray(rgb).tobytes())
         _stamp(msg.timestamp, t)
         self._put(TOPIC_COLOR, msg, ns, index)
-        d = RawImage(frame_id="camera", width=w, height=h, encoding="16UC1", step=w * 2,
+        d = RawImage(frame_id=FRAME_CAMERA, width=w, height=h, encoding="16UC1", step=w * 2,
                      data=np.ascontiguousarray(depth, dtype="<u2").tobytes())
         _stamp(d.timestamp, t)
         self._put(TOPIC_DEPTH, d, ns, index)
         self._put(TOPIC_CALIB, _calibration(K, w, h, t), ns, index)
         if pose is not None:
-            self.write_pose(TOPIC_POSE_GT, index, t, pose, child="camera_gt")
+            self.write_pose(TOPIC_POSE_GT, index, t, pose, FRAME_WORLD, FRAME_CAMERA_GT)
+            self.write_transform(index, t, FRAME_CAMERA_GT, FRAME_CAMERA, np.eye(4))
         self.count += 1
 
-    def write_pose(self, topic: str, index: int, t: float, pose: np.ndarray, child: str) -> None:
-        """A PoseInFrame on ``topic`` plus the matching world -> ``child`` FrameTransform."""
+    def write_pose(self, topic: str, index: int, t: float, pose: np.ndarray, parent: str,
+                   child: str) -> None:
+        """A PoseInFrame in frame ``parent`` on ``topic`` plus the matching ``parent`` ->
+        ``child`` FrameTransform."""
         ns = int(round(t * 1e9))
-        p = PoseInFrame(frame_id="world")
+        p = PoseInFrame(frame_id=parent)
         _stamp(p.timestamp, t)
         _pose_fields(p.pose, pose)
         self._put(topic, p, ns, index)
-        tf = FrameTransform(parent_frame_id="world", child_frame_id=child)
+        self.write_transform(index, t, parent, child, pose)
+
+    def write_transform(self, index: int, t: float, parent: str, child: str,
+                        T: np.ndarray) -> None:
+        """A ``parent`` -> ``child`` FrameTransform on /tf: ``T`` (4x4) maps child coordinates
+        to parent coordinates."""
+        ns = int(round(t * 1e9))
+        tf = FrameTransform(parent_frame_id=parent, child_frame_id=child)
         _stamp(tf.timestamp, t)
-        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in pose[:3, 3])
-        q = Rotation.from_matrix(pose[:3, :3]).as_quat()
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in q)
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
+        _rotation_fields(tf.rotation, T[:3, :3])
         self._put(TOPIC_TF, tf, ns, index)
 
     def _put(self, topic: str, msg, ns: int, index: int) -> None:
         self._writer.write_message(topic, msg, log_time=ns, publish_time=ns, sequence=index)
 
-    def add_metadata(self, data: dict) -> None:
-        """Plain data, stored as JSON strings under the ``spslam.scan`` record."""
-        self._writer.add_metadata(METADATA_NAME, {k: json.dumps(v) for k, v in data.items()})
+    def add_metadata(self, data: dict, name: str = METADATA_NAME) -> None:
+        """Plain data, stored as JSON strings under the record ``name`` (``spslam.scan``)."""
+        self._writer.add_metadata(name, {k: json.dumps(v) for k, v in data.items()})
 
     def close(self) -> None:
         self._writer.finish()
@@ -142,7 +167,7 @@ class ScanWriter:
 
 def _calibration(K: np.ndarray, w: int, h: int, t: float) -> CameraCalibration:
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    c = CameraCalibration(frame_id="camera", width=w, height=h, distortion_model="plumb_bob",
+    c = CameraCalibration(frame_id=FRAME_CAMERA, width=w, height=h, distortion_model="plumb_bob",
                           D=[0.0] * 5, K=[float(v) for v in K.reshape(-1)],
                           R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
                           P=[float(fx), 0, float(cx), 0, 0, float(fy), float(cy), 0, 0, 0, 1.0, 0])
@@ -232,6 +257,18 @@ class ScanReader:
 
     def __len__(self) -> int:
         return self.info.num_frames
+
+    def gt_poses(self) -> dict[int, np.ndarray]:
+        """Frame index -> ground-truth 4x4 camera-to-world pose of the frames that carry one
+        (only the pose topic is read)."""
+        f, reader = self._open()
+        try:
+            return {m.sequence: pose_matrix(d.pose.position, d.pose.orientation)
+                    for _, _, m, d in reader.iter_decoded_messages(topics=[TOPIC_POSE_GT])}
+        except McapError as e:
+            raise InputError(self.path, f"corrupt MCAP ({e})") from None
+        finally:
+            f.close()
 
     def __iter__(self) -> Iterator[ScanFrame]:
         return self.iter_frames(0)

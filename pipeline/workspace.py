@@ -11,6 +11,7 @@ Every artifact path is defined here and nowhere else. Layout::
       ingest/provenance.json   resolved config, package versions, input hashes, code version
       slam/ ...                later stages, one folder each
       checkpoints/<stage>/<key>/   in-stage checkpoints of long stages (survive a crash)
+      export/<format>/         ``export``'s outputs (not a stage: no manifest record)
 
 A stage writes into ``WS/.tmp-<stage>-<pid>/`` and renames it into place; only then is it recorded
 done in the manifest. A crash leaves the old state or the new one, never a half-written artifact
@@ -53,6 +54,7 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "model": "model.pt",
         "losses": "losses.json",
         "plot_losses": "losses.png",
+        "poses_mcap": "poses.mcap",
         "provenance": "provenance.json",
     },
     "mesh": {
@@ -68,6 +70,7 @@ ARTIFACTS: dict[str, dict[str, str]] = {
         "texture": "texture.png",
         "stats": "texture_stats.json",
         "preview": "preview.png",
+        "transform": "mesh_transform.json",
         "provenance": "provenance.json",
     },
     "eval": {
@@ -158,6 +161,10 @@ class Workspace:
     def artifact(self, stage: str, name: str) -> Path:
         """Final path of a named artifact, e.g. ``artifact('ingest', 'scan')``."""
         return self.stage_dir(stage) / ARTIFACTS[stage][name]
+
+    def export_dir(self, fmt: str) -> Path:
+        """Default output folder of ``export --format fmt``."""
+        return self.root / "export" / fmt
 
     def checkpoint_dir(self, stage: str, key: str) -> Path:
         return self.root / "checkpoints" / stage / key[:16]

@@ -5,6 +5,8 @@ Outputs (``WS/refine/``):
 
 - ``trajectory.txt``: the refined poses (TUM, camera-to-world, OpenCV camera frame);
 - ``model.pt``: the refined scene field's state dict;
+- ``poses.mcap``: the refined poses for Foxglove (:func:`pipeline.frames.write_trajectory_mcap`,
+  topic ``/refine/pose``), the final trajectory to open beside the scan;
 - ``losses.json``: the training loss of every iteration and each frame's loss on a fixed pixel
   sample before and after; ``losses.png`` plots them;
 - ``provenance.json``.
@@ -29,6 +31,7 @@ import torch
 
 from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import StageError
+from pipeline.frames import write_trajectory_mcap
 from pipeline.mcap_io import ScanReader
 from pipeline.models import load_field, load_pixeldb, setup_torch
 from pipeline.progress import progress_bar
@@ -93,7 +96,8 @@ def _optimise(tmp: Path, ws: Workspace, cfg: Config, ckpt_dir: Path, log: Callab
     field = load_field(model_path, cfg)
     db = load_pixeldb(ws.artifact("slam", "pixeldb"), cfg)
     stamps, T = read_tum(traj_path)
-    K = torch.tensor(ScanReader(ws.artifact("ingest", "scan")).info.K, dtype=torch.float32)
+    scan = ScanReader(ws.artifact("ingest", "scan"))
+    K = torch.tensor(scan.info.K, dtype=torch.float32)
     poses = matrix_to_pose7(torch.from_numpy(T)).float().to(cfg.device)
     try:
         before = frame_losses(field, poses, db, K, cfg, cfg.refine.eval_pixels)
@@ -111,13 +115,15 @@ def _optimise(tmp: Path, ws: Workspace, cfg: Config, ckpt_dir: Path, log: Callab
     loop_s = time.perf_counter() - t0
     refined = refiner.refined_poses()
     after = frame_losses(field, refined, db, K, cfg, cfg.refine.eval_pixels)
+    final = pose7_to_matrix(refined.detach().cpu().double()).numpy()
     if cfg.refine.iters == 0:  # pass the slam outputs through, byte for byte
         shutil.copyfile(traj_path, tmp / names["trajectory"])
         shutil.copyfile(model_path, tmp / names["model"])
+        final = T
     else:
-        write_tum(tmp / names["trajectory"], stamps,
-                  pose7_to_matrix(refined.detach().cpu().double()).numpy())
+        write_tum(tmp / names["trajectory"], stamps, final)
         torch.save(field.state_dict(), tmp / names["model"])
+    write_trajectory_mcap(tmp / names["poses_mcap"], "refine", stamps, final, scan.gt_poses())
     return _write_losses(tmp, losses, before.numpy(), after.numpy(), loop_s)
 
 

@@ -21,10 +21,12 @@ import torch
 
 from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import InputError, StageError
-from pipeline.mcap_io import ScanReader, ScanWriter
+from pipeline.frames import write_trajectory_mcap
+from pipeline.mcap_io import ScanReader
 from pipeline.models import setup_torch
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
+from pipeline.run_metrics import model_size
 from pipeline.trajectory import write_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
@@ -117,7 +119,7 @@ def _no_depth(reader: ScanReader, slam: SpSlam, index: int, log: Callable) -> No
                          "half must have")
 
 
-def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
+def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list, gt: dict) -> dict:
     names = ARTIFACTS["slam"]
     poses = slam.poses_matrix().cpu().numpy().astype(np.float64)
     write_tum(tmp / names["trajectory"], timestamps, poses)
@@ -129,9 +131,7 @@ def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
         w.writeheader()
         for r, t in zip(rows, timestamps):
             w.writerow({**r, "timestamp": f"{t:.6f}"})
-    with ScanWriter(tmp / names["poses_mcap"]) as mc:
-        for i, (t, T) in enumerate(zip(timestamps, poses)):
-            mc.write_pose("/slam/pose", i, t, T, child="camera_est")
+    write_trajectory_mcap(tmp / names["poses_mcap"], "slam", timestamps, poses, gt)
     return _summary(slam)
 
 
@@ -143,7 +143,7 @@ def _summary(slam: SpSlam) -> dict:
         "frames": len(st),
         "frames_no_depth": len(slam.skipped),
         "voxels": slam.field.volume.num_voxels,
-        "model_mb": round(slam.field.nbytes / 1e6, 3),
+        **model_size(slam.field),
         "pixeldb_mb": round(slam.pixeldb.nbytes / 1e6, 3),
         "track_ms_per_iter": round(float(np.mean(track)), 2) if track else None,
         "map_ms_per_iter": round(float(np.mean(mapping)), 2) if mapping else None,
@@ -183,7 +183,7 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
         t0 = time.perf_counter()
         slam, timestamps = _run_loop(reader, cfg, ckpt_dir, log)
         wall = time.perf_counter() - t0
-        summary = _write_outputs(tmp, slam, timestamps)
+        summary = _write_outputs(tmp, slam, timestamps, reader.gt_poses())
         summary["loop_s"] = round(wall, 2)
         if slam.device.type == "cuda":  # peak of this process's allocations on the device, MiB
             summary["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(slam.device) / 2**20,
@@ -197,7 +197,7 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
     if not outcome.skipped:
         log(f"slam: {summary.get('frames')} frames ({summary.get('frames_no_depth')} without "
             f"depth, skipped), {summary.get('voxels')} voxels, "
-            f"model {summary.get('model_mb')} MB, "
+            f"model {summary.get('model_mb')} MB (parameters, float32), "
             f"tracking {summary.get('track_ms_per_iter')} ms/it, "
             f"mapping {summary.get('map_ms_per_iter')} ms/it")
     return SlamResult(outcome.out_dir, summary.get("frames", 0), outcome.skipped, summary)

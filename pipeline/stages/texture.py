@@ -11,6 +11,13 @@ Outputs (``WS/texture/``): ``mesh_textured.glb`` (texture embedded), ``mesh_text
 ``.mtl`` + ``texture.png``, ``texture_stats.json`` (texel coverage and counts; the timings are
 in the manifest and the provenance),
 ``preview.png`` (the atlas and a top-down colour view) and ``provenance.json``.
+
+The GLB and OBJ are gravity aligned, +Y up, in metres (glTF's convention; Blender's default OBJ
+import turns +Y up into its +Z up): up comes from the ground-truth world when the scan has poses
+in a gravity-aligned one, else from the cameras' mean up direction
+(:func:`pipeline.frames.gltf_transform`). ``mesh_transform.json`` records the 4x4 that takes the
+estimated world (``mesh.ply``'s and ``trajectory.txt``'s frame) into theirs, and where up came
+from.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import trimesh
 from PIL import Image
 
 from pipeline.errors import StageError
+from pipeline.frames import gltf_transform
 from pipeline.mcap_io import ScanReader
 from pipeline.models import estimate_source, load_field, read_mesh
 from pipeline.provenance import config_sections, write_stage_provenance
@@ -77,14 +85,33 @@ def _read_mesh(path: Path, max_faces: int) -> tuple[np.ndarray, np.ndarray, dict
     return v, f, info
 
 
-def _photometric(colours, points, normals, cfg: Config, scan: Path, trajectory: Path, log):
-    """Blend the input frames into ``colours`` (T, 3) where some frame sees the texel; returns
-    the fraction of texels seen."""
-    t = cfg.texture
+def _poses(scan: Path, trajectory: Path) -> tuple[ScanReader, np.ndarray]:
+    """The scan's reader and the trajectory's (N, 4, 4) poses, one per frame of the scan."""
     reader = ScanReader(scan)
     _, poses = read_tum(trajectory)
     if len(poses) != len(reader):
         raise StageError(f"{trajectory}: {len(poses)} poses for {len(reader)} frames in {scan}")
+    return reader, poses
+
+
+def _mesh_frame(tmp: Path, scan: Path, trajectory: Path) -> np.ndarray:
+    """The estimated world -> gravity-aligned +Y-up transform, recorded in
+    ``mesh_transform.json``."""
+    reader, poses = _poses(scan, trajectory)
+    T, info = gltf_transform(poses, reader.gt_poses(), reader.info.format)
+    record = {"matrix": T.tolist(), **info,
+              "from": "the estimated world (mesh.ply, trajectory.txt), metres",
+              "to": "mesh_textured.glb / .obj: gravity aligned, +Y up, metres",
+              "use": "p_file = matrix @ [p_estimated, 1]"}
+    (tmp / ARTIFACTS["texture"]["transform"]).write_text(json.dumps(record, indent=2) + "\n")
+    return T
+
+
+def _photometric(colours, points, normals, cfg: Config, scan: Path, trajectory: Path, log):
+    """Blend the input frames into ``colours`` (T, 3) where some frame sees the texel; returns
+    the fraction of texels seen."""
+    t = cfg.texture
+    reader, poses = _poses(scan, trajectory)
     baker = PhotometricBaker(points, normals, t.depth_tolerance, t.min_cos)
     K = np.asarray(reader.info.K, np.float64)
     for frame in reader:
@@ -139,7 +166,8 @@ def _bake(tmp: Path, cfg: Config, model: Path, trajectory: Path, ws: Workspace, 
     image, grown = dilate(image.reshape(t.size, t.size, 3), mask.reshape(t.size, t.size),
                           t.padding)
     clock.append(time.perf_counter())
-    _export(tmp, v, faces, uv, image)
+    T = _mesh_frame(tmp, ws.artifact("ingest", "scan"), trajectory)
+    _export(tmp, v @ T[:3, :3].T + T[:3, 3], faces, uv, image)
     coverage = float(mask.mean())
     small = cv2.resize(image, (t.preview_size, t.preview_size), interpolation=cv2.INTER_AREA)
     plot_texture_preview(tmp / ARTIFACTS["texture"]["preview"], small,
@@ -165,11 +193,9 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
     est = ws.require_done(src)["outputs"]
     mesh = ws.require_done("mesh")["outputs"]
     names = ARTIFACTS[src]
+    scan = ws.require_done("ingest")["outputs"][ARTIFACTS["ingest"]["scan"]]
     inputs = {"source": src, "mesh": mesh[ARTIFACTS["mesh"]["mesh"]],
-              "model": est[names["model"]]}
-    if cfg.texture.mode == "photometric":
-        scan = ws.require_done("ingest")["outputs"][ARTIFACTS["ingest"]["scan"]]
-        inputs.update(trajectory=est[names["trajectory"]], scan=scan)
+              "model": est[names["model"]], "trajectory": est[names["trajectory"]], "scan": scan}
     scfg = stage_config(cfg)
 
     def body(tmp: Path, key: str) -> dict:
