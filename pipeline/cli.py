@@ -18,6 +18,9 @@ from pipeline.workspace import STAGES, Workspace, atomic_write_text
 from spslam.config import Config
 
 _DEBUG = {"on": False}
+PROG_NAME = "spslam-pipeline"
+"""The command's name, also under ``python -m pipeline.cli``: usage lines, and shell completion's
+variable ``_SPSLAM_PIPELINE_COMPLETE``."""
 
 
 def _default(key: str):
@@ -422,7 +425,7 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point: one-line errors, exit code 2 for user errors."""
     warnings.formatwarning = _one_line_warning
     try:
-        cli.main(args=argv, standalone_mode=False)
+        cli.main(args=argv, prog_name=PROG_NAME, standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         sys.exit(130)
