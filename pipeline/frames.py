@@ -62,11 +62,21 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + V + V @ V / (1.0 + c)
 
 
-def cameras_up(poses: np.ndarray) -> np.ndarray:
-    """The cameras' mean up direction (unit, world) from camera-to-world poses (N, 4, 4): the
-    mean of each camera's -y axis (OpenCV cameras' y points down), which is the world's up for a
-    camera held level, rolled and pitched either way."""
-    up = -np.asarray(poses, np.float64)[:, :3, 1].mean(axis=0)
+def cameras_up(poses: np.ndarray, level: float = 0.1) -> np.ndarray:
+    """The world's up direction (unit) as the cameras (N, 4, 4 camera-to-world) show it.
+
+    A hand-held camera keeps its x axis about level while it turns and tilts, so when the x axes
+    lie near one plane (the smallest eigenvalue of their scatter under ``level`` times the
+    middle one) up is that plane's normal, whatever the cameras' pitch; otherwise (cameras that
+    roll, or never turn) it is the mean of the cameras' -y axes (OpenCV's y points down). Either
+    way it points the side of the mean -y."""
+    P = np.asarray(poses, np.float64)
+    up = -P[:, :3, 1].mean(axis=0)
+    x = P[:, :3, 0]
+    w, V = np.linalg.eigh(x.T @ x / len(x))
+    normal = V[:, 0]
+    if w[0] < level * w[1] and abs(normal @ up) > 1e-9:
+        up = normal * np.sign(normal @ up)
     n = np.linalg.norm(up)
     if not n > 1e-9:
         raise ValueError("the cameras' up directions cancel out")
@@ -81,7 +91,7 @@ def gltf_transform(est: np.ndarray, gt: dict[int, np.ndarray], fmt: str
 
     With ground truth in a gravity-aligned world (:data:`GT_UP`), the estimated world is aligned
     to it (:func:`align_worlds`) and its up axis turned onto +Y, so the mesh lies in the
-    ground-truth world's axes. Otherwise the cameras' mean up direction (:func:`cameras_up`) is
+    ground-truth world's axes. Otherwise the cameras' up direction (:func:`cameras_up`) is
     turned onto +Y.
 
     Args:
@@ -97,7 +107,7 @@ def gltf_transform(est: np.ndarray, gt: dict[int, np.ndarray], fmt: str
         info = {"up_from": f"ground truth ({fmt}: world up {list(GT_UP[fmt])}, {len(idx)} poses)"}
     else:
         T = _rigid(rotation_between(cameras_up(est), Y_UP), np.zeros(3))
-        info = {"up_from": f"the cameras' mean up direction ({len(est)} cameras)"}
+        info = {"up_from": f"the cameras' up direction ({len(est)} cameras)"}
     return T, info
 
 

@@ -12,12 +12,12 @@ as the message sequence number:
   ground truth exists, so Foxglove's 3D panel places the images at the ground-truth camera.
 
 The frames (:data:`FRAME_WORLD` and the rest): ``world`` is the ground-truth world; images and
-calibration are in ``camera``. A trajectory MCAP (:func:`write_trajectory_mcap`, the slam and
-refine stages' ``poses.mcap``) publishes world -> ``<stage>_world`` (the estimated world, aligned to
-the ground truth when the scan has it, else the identity) and ``<stage>_world`` ->
-``camera_<stage>``, and, for a scan without ground truth, ``camera_<stage>`` -> camera: every
-frame a message names is reachable in /tf from ``world`` once the scan and its trajectory MCAP are
-open together.
+calibration are in ``camera``. A trajectory MCAP (the slam and refine stages' ``poses.mcap``,
+:func:`pipeline.frames.write_trajectory_mcap`) publishes world -> ``<stage>_world`` (the
+estimated world, aligned to the ground truth when the scan has it, else the identity) and
+``<stage>_world`` -> ``camera_<stage>``, and, for a scan without ground truth,
+``camera_<stage>`` -> camera: every frame a message names is reachable in /tf from ``world`` once
+the scan and its trajectory MCAP are open together.
 
 Poses are camera-to-world in the OpenCV camera frame (x right, y down, z forward). A metadata record
 ``spslam.scan`` holds the source format, depth scale, invalid depth values, intrinsics, frame count

@@ -14,7 +14,7 @@ in the manifest and the provenance),
 
 The GLB and OBJ are gravity aligned, +Y up, in metres (glTF's convention; Blender's default OBJ
 import turns +Y up into its +Z up): up comes from the ground-truth world when the scan has poses
-in a gravity-aligned one, else from the cameras' mean up direction
+in a gravity-aligned one, else from the cameras' up direction
 (:func:`pipeline.frames.gltf_transform`). ``mesh_transform.json`` records the 4x4 that takes the
 estimated world (``mesh.ply``'s and ``trajectory.txt``'s frame) into theirs, and where up came
 from.

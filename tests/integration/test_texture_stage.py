@@ -17,7 +17,7 @@ SLAM = ["mapping.iters_first=100", "mapping.iters=4", "tracking.enabled=false",
         "mapping.pixels=512", "pixeldb.per_frame=500", "slam.checkpoint_every=100"]
 SIZE = ["--size", "256", "--set", "texture.max_faces=4000", "--set", "texture.padding=1"]
 OUTPUTS = ("mesh_textured.glb", "mesh_textured.obj", "mesh_textured.mtl", "texture.png",
-           "texture_stats.json", "preview.png")
+           "texture_stats.json", "preview.png", "mesh_transform.json")
 
 
 @pytest.fixture(scope="module")
@@ -70,15 +70,18 @@ def test_texture_outputs_load_back_with_uvs_and_texture(meshed_ws, tmp_path, cap
     assert stats["texel_coverage"] == pytest.approx(stats["texels"] / 256 ** 2)
     assert stats["texel_coverage_dilated"] > stats["texel_coverage"]
     field = load_field(ws / "slam" / "model.pt", load_saved(ws / "config.yaml"))
+    T = np.array(json.loads((out_dir / "mesh_transform.json").read_text())["matrix"])
     for name in ("mesh_textured.glb", "mesh_textured.obj"):
         m = trimesh.load(out_dir / name, force="mesh", process=False)
         assert isinstance(m.visual, trimesh.visual.TextureVisuals), name
         assert m.visual.uv.shape == (len(m.vertices), 2) and len(m.faces) == stats["mesh"]["faces"]
         assert _texture_image(m).size == (256, 256)
-        # the texture at a face's UV centroid is the colour field at its 3D centroid
+        # the texture at a face's UV centroid is the colour field at its 3D centroid (taken
+        # back from the file's +Y-up frame into the estimated world)
         uv_c = m.visual.uv[m.faces].mean(axis=1)
         baked = uv_to_color(uv_c, _texture_image(m))[:, :3].astype(float)
-        diff = np.abs(baked - bake_field(field, m.triangles_center))
+        centres = (m.triangles_center - T[:3, 3]) @ T[:3, :3]
+        diff = np.abs(baked - bake_field(field, centres))
         assert np.median(diff) < 3.0 and diff.mean() < 6.0, \
             f"{name}: colour difference median {np.median(diff):.1f}, mean {diff.mean():.1f}"
         o = o3d.io.read_triangle_mesh(str(out_dir / name), True)

@@ -82,6 +82,31 @@ def test_without_ground_truth_the_cameras_up_goes_to_y():
     np.testing.assert_allclose(T2, T)
 
 
+def _level_cameras(yaws, pitch: float, roll: float = 0.0) -> np.ndarray:
+    base = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # columns: x right, y down, z ahead
+    out = np.tile(np.eye(4), (len(yaws), 1, 1))
+    for T, yaw in zip(out, yaws):
+        T[:3, :3] = (Rotation.from_euler("z", yaw).as_matrix() @ base
+                     @ Rotation.from_euler("xz", [pitch, roll]).as_matrix())
+    return out
+
+
+def test_cameras_up_ignores_a_common_pitch():
+    """Cameras all looking 35 degrees down at a desk while turning: their mean -y is 35 degrees
+    off, but their level x axes give up exactly."""
+    poses = _level_cameras(np.linspace(-1.0, 1.0, 30), pitch=-0.61)
+    np.testing.assert_allclose(cameras_up(poses), [0, 0, 1], atol=1e-9)
+    mean_down = -poses[:, :3, 1].mean(axis=0)
+    assert np.degrees(np.arccos(mean_down[2] / np.linalg.norm(mean_down))) > 30
+
+
+def test_cameras_up_falls_back_to_the_mean_minus_y_when_the_x_axes_do_not_say():
+    """One heading only (x axes parallel): up is the mean -y, pitch and all."""
+    poses = _level_cameras(np.zeros(5), pitch=-0.3)
+    expected = -poses[0, :3, 1]
+    np.testing.assert_allclose(cameras_up(poses), expected, atol=1e-9)
+
+
 def _scan(path, gt: np.ndarray | None, n: int = 4) -> None:
     K = np.array([[50.0, 0, 16], [0, 50, 12], [0, 0, 1]])
     with ScanWriter(path) as w:
