@@ -4,13 +4,15 @@ read (the ``export`` command).
 - ``colmap``: a COLMAP text model, ``sparse/0/cameras.txt`` (one PINHOLE camera),
   ``images.txt`` (world-to-camera quaternion ``QW QX QY QZ`` and translation per image; COLMAP's
   camera frame is OpenCV's, as ours) and an empty ``points3D.txt``, with the colour frames in
-  ``images/``: the layout COLMAP's GUI, gsplat and 3D Gaussian Splatting read.
+  ``images/`` (the ``images/`` + ``sparse/0/`` layout COLMAP, gsplat and 3D Gaussian Splatting
+  read; the latter two start from points3D, which COLMAP's point_triangulator can fill).
 - ``nerfstudio``: ``transforms.json`` (``camera_model`` OPENCV without distortion, ``fl_x fl_y cx
   cy w h``, per frame ``file_path``, ``depth_file_path`` and ``transform_matrix``, the
   camera-to-world in nerfstudio's OpenGL camera frame: x right, y up, z backwards), ``images/``,
   ``depth/`` (16-bit PNG in millimetres, 0 = invalid: nerfstudio's default
-  ``depth_unit_scale_factor`` 0.001) and ``sparse_pc.ply`` (the fused point cloud, the
-  ``ply_file_path`` that splatfacto starts from).
+  ``depth_unit_scale_factor`` 0.001, an option of its dataparser; the key in transforms.json only
+  records it) and ``sparse_pc.ply`` (the fused point cloud, the ``ply_file_path`` that
+  splatfacto starts from).
 - ``open3d``: ``camera_trajectory.json`` (an Open3D PinholeCameraTrajectory: intrinsics and the
   world-to-camera extrinsic per frame), ``camera_intrinsic.json``, ``color/`` and ``depth/``
   (millimetres, Open3D's default depth scale 1000).
