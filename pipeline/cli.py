@@ -315,7 +315,7 @@ def export_cmd(ws: Path, fmt: str, out: Path | None, every: int, voxel: float) -
     workspace.require_existing()
     cfg = resolve_config(workspace, None, ())
     export(workspace, fmt, out, ExportOptions(every, voxel, cfg.volume.max_depth),
-           log=click.echo)
+           log=stage_logger(workspace.log_path("export")))
 
 
 @cli.command("pretrain-encoder")

@@ -30,7 +30,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -42,6 +42,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.errors import StageError
 from pipeline.mcap_io import ScanFrame, ScanReader
 from pipeline.models import estimate_source
+from pipeline.progress import progress_bar
 from pipeline.trajectory import read_tum
 from pipeline.workspace import Workspace, replace_dir, sha256_file
 
@@ -78,10 +79,12 @@ class _Job:
     opts: ExportOptions
 
     def frames(self):
-        """The exported frames, in order, with their camera-to-world poses."""
-        for f in self.reader:
-            if f.index % self.opts.every == 0:
-                yield f, self.poses[f.index]
+        """The exported frames, in order, with their camera-to-world poses (a progress bar)."""
+        with progress_bar(len(self.reader), "export", "frame") as bar:
+            for f in self.reader:
+                if f.index % self.opts.every == 0:
+                    yield f, self.poses[f.index]
+                bar.update(1)
 
 
 def frame_name(index: int) -> str:
@@ -252,12 +255,12 @@ def export(ws: Workspace, fmt: str, out: Path | None = None,
             n = _WRITERS[fmt](tmp, _Job(reader, poses, opts))
             record = {"format": fmt, "source": src, "trajectory": str(traj),
                       "trajectory_sha256": sha256_file(traj), "scan_sha256": sha256_file(scan),
-                      "frames": n, "options": opts.__dict__,
+                      "frames": n, "options": asdict(opts),
                       "world": "the estimated world of trajectory.txt (OpenCV cameras), metres"}
             (tmp / RECORD).write_text(json.dumps(record, indent=2) + "\n")
             replace_dir(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-    log(f"export: {n} frames of the {src} trajectory as {fmt} in {out}")
+        log(f"export: {n} frames of the {src} trajectory as {fmt} in {out}")  # logs: locked too
     return ExportResult(out, fmt, src, n)

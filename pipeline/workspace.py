@@ -6,7 +6,7 @@ Every artifact path is defined here and nowhere else. Layout::
       manifest.json            the truth: one record per stage (key, status, hashes, timings)
       config.yaml              the resolved config of the latest run
       .lock                    held (flock) while a stage runs
-      logs/<stage>.log         the stage's log
+      logs/<stage>.log         the stage's log (and logs/export.log, ``export``'s)
       ingest/scan.mcap         input frames, calibration, ground truth (Foxglove schemas)
       ingest/provenance.json   resolved config, package versions, input hashes, code version
       slam/ ...                later stages, one folder each

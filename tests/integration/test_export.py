@@ -205,6 +205,9 @@ def test_export_default_folder_is_replaced_whole(done_ws, tmp_path, capsys):
     assert sorted(p.name for p in (out / "color").iterdir()) == ["frame_000000.png",
                                                                 "frame_000003.png"]
     assert not list(ws.glob("export/.tmp-*"))
+    log = (ws / "logs" / "export.log").read_text().splitlines()  # earlier tests' lines too
+    assert [ln.split(" ", 2)[2] for ln in log[-2:]] == [
+        f"export: {n} frames of the refine trajectory as open3d in {out}" for n in (6, 2)]
 
 
 def _floor_normal(vertices: np.ndarray) -> np.ndarray:
