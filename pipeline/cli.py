@@ -18,6 +18,9 @@ from pipeline.workspace import STAGES, Workspace, atomic_write_text
 from spslam.config import Config
 
 _DEBUG = {"on": False}
+PROG_NAME = "spslam-pipeline"
+"""The command's name, also under ``python -m pipeline.cli``: usage lines, and shell completion's
+variable ``_SPSLAM_PIPELINE_COMPLETE``."""
 
 
 def _default(key: str):
@@ -290,6 +293,31 @@ def run_cmd(paths, start, stop, device, gt_traj, gt_mesh, fmt, stride, first, en
         click.echo(f"run: report at {workspace.artifact('eval', 'report_html')}")
 
 
+@cli.command("export")
+@click.argument("ws", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--format", "fmt", required=True,
+              type=click.Choice(("colmap", "nerfstudio", "open3d", "ply")),
+              help="colmap: text model + images; nerfstudio: transforms.json + images, depth and "
+                   "a point cloud; open3d: PinholeCameraTrajectory JSON + colour and depth; "
+                   "ply: fused point cloud.")
+@click.option("--out", type=click.Path(path_type=Path, file_okay=False), default=None,
+              help="Output folder, replaced atomically (default: WS/export/FORMAT).")
+@click.option("--every", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Export every N-th frame.")
+@click.option("--voxel", type=click.FloatRange(min=0, min_open=True), default=0.01,
+              show_default=True, help="Voxel size of the fused point cloud, metres.")
+def export_cmd(ws: Path, fmt: str, out: Path | None, every: int, voxel: float) -> None:
+    """Export WS's final trajectory (refine's, else slam's) with its scan's frames for COLMAP,
+    nerfstudio or Open3D, or as a fused point cloud."""
+    from pipeline.export import ExportOptions, export
+
+    workspace = Workspace(ws)
+    workspace.require_existing()
+    cfg = resolve_config(workspace, None, ())
+    export(workspace, fmt, out, ExportOptions(every, voxel, cfg.volume.max_depth),
+           log=stage_logger(workspace.log_path("export")))
+
+
 @cli.command("pretrain-encoder")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Output weights file (.pt); NAME.json, NAME_loss.json and NAME_loss.png go "
@@ -397,7 +425,7 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point: one-line errors, exit code 2 for user errors."""
     warnings.formatwarning = _one_line_warning
     try:
-        cli.main(args=argv, standalone_mode=False)
+        cli.main(args=argv, prog_name=PROG_NAME, standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("aborted", err=True)
         sys.exit(130)
