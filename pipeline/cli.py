@@ -77,7 +77,13 @@ def cli(debug: bool) -> None:
 @click.option("--noise/--clean", default=False, show_default=True,
               help="Kinect-like depth and colour noise.")
 @click.option("--seed", default=0, show_default=True)
-def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: int) -> None:
+@click.option("--raycaster", type=click.Choice(["auto", "open3d", "torch"]), default="auto",
+              show_default=True, help="Ray caster: open3d (CPU), torch (any device), auto: open3d "
+                                      "on the CPU when installed, else torch.")
+@click.option("--device", default="cpu", show_default=True,
+              help="Device of the torch ray caster (cpu, cuda, cuda:N).")
+def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: int, raycaster: str,
+          device: str) -> None:
     """Generate a synthetic indoor RGB-D scene in TUM layout at OUT."""
     from pipeline.progress import progress_bar
     from pipeline.synth import SynthOptions, generate
@@ -87,7 +93,8 @@ def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: in
     except ValueError as e:
         raise click.BadParameter(str(e)) from None
     with progress_bar(frames, "synth", "frame") as bar:
-        res = generate(out, opts, progress=lambda i, n: bar.update(1))
+        res = generate(out, opts, progress=lambda i, n: bar.update(1), raycaster=raycaster,
+                       device=device)
     click.echo(f"synth: {res.frames} frames at {width}x{height} written to {res.root}")
 
 

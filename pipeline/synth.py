@@ -1,7 +1,7 @@
 """Deterministic synthetic RGB-D sequences in TUM RGB-D layout, with exact ground truth.
 
-A seeded room (:mod:`pipeline.synth_scene`) is ray cast on the CPU with open3d from a smooth
-hand-held camera path. Conventions, shared with the rest of the project:
+A seeded room (:mod:`pipeline.synth_scene`) is ray cast (:mod:`pipeline.synth_raycast`: open3d on
+the CPU, or torch on any device where open3d is missing) from a smooth hand-held camera path. Conventions, shared with the rest of the project:
 
 - poses are camera-to-world 4x4 in the OpenCV camera frame (x right, y down, z forward); the world
   frame is z up, metres;
@@ -31,11 +31,11 @@ from typing import Callable
 
 import cv2
 import numpy as np
-import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InputError
-from pipeline.synth_scene import Scene, build_scene, raycaster, scene_mesh, surface_colour
+from pipeline.synth_raycast import make_caster
+from pipeline.synth_scene import Scene, build_scene, scene_mesh, surface_colour, write_ply
 
 VERSION = 1
 DEPTH_SCALE = 5000
@@ -150,16 +150,17 @@ def _look_at(pos: np.ndarray, target: np.ndarray, jitter: np.ndarray) -> np.ndar
     return poses
 
 
-def camera_poses(seed: int, times: np.ndarray, rc: o3d.t.geometry.RaycastingScene) -> np.ndarray:
+def camera_poses(seed: int, times: np.ndarray, caster) -> np.ndarray:
     """Camera-to-world poses (N, 4, 4) at ``times`` (N,) seconds. The path is periodic; parameters
     are redrawn (deterministically) until the whole loop keeps ``MIN_CLEARANCE`` from every surface
-    and, sampled at 30 Hz, moves less than ``MAX_STEP`` metres and ``MAX_TURN`` degrees per step."""
+    and, sampled at 30 Hz, moves less than ``MAX_STEP`` metres and ``MAX_TURN`` degrees per step.
+    ``caster`` is a :mod:`pipeline.synth_raycast` caster of the scene."""
     rng = np.random.default_rng([seed, 1])
     loop = np.arange(int(PATH_PERIOD * 30) + 1) / 30.0
     for _ in range(50):
         params = _path_params(rng)
         poses = _look_at(*_path_eval(params, loop))
-        clearance = rc.compute_distance(o3d.core.Tensor(poses[:, :3, 3].astype(np.float32))).numpy()
+        clearance = caster.distance(poses[:, :3, 3])
         step, turn = path_steps(poses)
         if clearance.min() >= MIN_CLEARANCE and step.max() <= MAX_STEP and turn.max() <= MAX_TURN:
             return _look_at(*_path_eval(params, np.asarray(times, dtype=np.float64)))
@@ -199,18 +200,15 @@ def pixel_rays(intr: dict) -> np.ndarray:
     return np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"], np.ones_like(u)], axis=2)
 
 
-def render(scene: Scene, rc: o3d.t.geometry.RaycastingScene, pose: np.ndarray, rays: np.ndarray):
-    """Ray cast one view. ``rays`` (H, W, 3) from :func:`pixel_rays`, ``pose`` camera-to-world 4x4.
+def render(scene: Scene, caster, pose: np.ndarray, rays: np.ndarray):
+    """Ray cast one view with a :mod:`pipeline.synth_raycast` caster. ``rays`` (H, W, 3) from
+    :func:`pixel_rays`, ``pose`` camera-to-world 4x4.
 
     Returns ``depth`` (H, W) float64 z-depth in metres (0 where nothing is hit), ``rgb`` (H, W, 3)
     float64 in [0, 1], and ``cos_inc`` (H, W): |cos| of the angle between ray and surface normal."""
     h, w, _ = rays.shape
     dirs = np.einsum("nc,kc->nk", rays.reshape(-1, 3), pose[:3, :3])  # R @ ray (einsum: no BLAS threads)
-    cast = np.concatenate([np.broadcast_to(pose[:3, 3], dirs.shape), dirs], axis=1).astype(np.float32)
-    hit = rc.cast_rays(o3d.core.Tensor(cast))
-    t_hit = hit["t_hit"].numpy().astype(np.float64)
-    gid = hit["geometry_ids"].numpy()
-    normals = hit["primitive_normals"].numpy().astype(np.float64)
+    t_hit, gid, normals = caster.cast(np.broadcast_to(pose[:3, 3], dirs.shape), dirs)
     ok = np.isfinite(t_hit)
     pts = pose[:3, 3] + t_hit[:, None] * dirs
     rgb = np.zeros((len(dirs), 3))
@@ -295,25 +293,23 @@ def _write_lists(root: Path, stamps: list[str], pose_lines: list[str]) -> None:
     (root / "groundtruth.txt").write_text("\n".join(head + pose_lines) + "\n")
 
 
-def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene) -> None:
+def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene, caster: str) -> None:
     (root / "intrinsics.json").write_text(json.dumps(intr, indent=2) + "\n")
     meta = {"generator": "pipeline.synth", "version": VERSION, "seed": opts.seed, "options": asdict(opts),
             "depth_scale": DEPTH_SCALE, "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
-            "objects": [o.name for o in scene.objects]}
+            "objects": [o.name for o in scene.objects], "raycaster": caster}
     (root / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
-    if not o3d.io.write_triangle_mesh(str(root / "mesh.ply"), scene_mesh(scene), write_ascii=False,
-                                      write_vertex_normals=True, write_vertex_colors=True):
-        raise OSError(f"could not write {root / 'mesh.ply'}")
+    write_ply(root / "mesh.ply", *scene_mesh(scene))
 
 
-def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamps, progress) -> None:
+def _write_frames(root: Path, opts: SynthOptions, scene: Scene, caster, poses, stamps, progress) -> None:
     rays = pixel_rays(intrinsics_for(opts.width, opts.height))
     times = np.arange(opts.frames) / opts.fps
     gains = exposure_gains(opts.seed, times)
     (root / "rgb").mkdir()
     (root / "depth").mkdir()
     for i, (stamp, pose) in enumerate(zip(stamps, poses)):
-        depth, rgb, cos_inc = render(scene, rc, pose, rays)
+        depth, rgb, cos_inc = render(scene, caster, pose, rays)
         if opts.noise:
             rng = np.random.default_rng([opts.seed, 3, i])
             depth, rgb = noisy_depth(depth, cos_inc, rng), noisy_rgb(rgb, gains[i], rng)
@@ -325,12 +321,15 @@ def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamp
 
 
 def generate(out: Path, opts: SynthOptions = SynthOptions(),
-             progress: Callable[[int, int], None] | None = None) -> SynthResult:
+             progress: Callable[[int, int], None] | None = None, raycaster: str = "auto",
+             device: str = "cpu") -> SynthResult:
     """Write a synthetic sequence to the folder ``out`` (new, or empty) and return where it lies.
 
     The folder is built next to ``out`` under ``<name>.partial`` and renamed into place at the end,
     so a crash never leaves a half-written sequence at ``out``. ``progress(done, total)`` is called
-    after each frame. The same options give byte-identical files."""
+    after each frame. The same options and ray caster give byte-identical files; ``raycaster``
+    (open3d, torch or auto) and ``device`` choose the caster (:func:`pipeline.synth_raycast.make_caster`);
+    the two casters' images agree to float rounding (a depth unit at a few silhouette pixels)."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "output folder exists and is not empty")
@@ -340,14 +339,14 @@ def generate(out: Path, opts: SynthOptions = SynthOptions(),
     tmp.mkdir(parents=True)
     try:
         scene = build_scene(opts.seed)
-        rc = raycaster(scene)
+        rc = make_caster(scene, raycaster, device)
         stamps = timestamps(opts.frames, opts.fps)
         gt = camera_poses(opts.seed, np.arange(opts.frames) / opts.fps, rc)
         lines = [pose_line(s, p) for s, p in zip(stamps, gt)]
         poses = [parse_pose_line(line) for line in lines]  # render exactly what the file says
         intr = intrinsics_for(opts.width, opts.height)
         _write_lists(tmp, stamps, lines)
-        _write_meta(tmp, opts, intr, scene)
+        _write_meta(tmp, opts, intr, scene, rc.name)
         _write_frames(tmp, opts, scene, rc, poses, stamps, progress)
         if out.exists():
             out.rmdir()

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
-import open3d as o3d
 from scipy.ndimage import map_coordinates
 
 ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT = 2.5, 2.0, 2.7
@@ -114,20 +115,69 @@ def _box(lo, hi, skip_bottom: bool = True):
     return _merge(_box_faces(lo, hi, skip_bottom=skip_bottom))
 
 
-def _o3d_arrays(mesh: o3d.geometry.TriangleMesh, shift) -> tuple[np.ndarray, np.ndarray]:
-    verts = np.asarray(mesh.vertices, dtype=np.float64) + np.asarray(shift, dtype=np.float64)
-    return verts, np.asarray(mesh.triangles, dtype=np.int32)
+def _ring_bands(first: int, rings: int, per_ring: int) -> list[np.ndarray]:
+    """Two triangles per quad between consecutive vertex rings (``rings`` rings of ``per_ring``
+    vertices from index ``first``), in open3d's order and orientation."""
+    j = np.arange(per_ring)
+    j1 = (j + 1) % per_ring
+    bands = []
+    for i in range(rings - 1):
+        b1 = first + per_ring * i
+        b2 = b1 + per_ring
+        bands.append(np.stack([np.stack([b2 + j, b1 + j1, b1 + j], 1),
+                               np.stack([b2 + j, b2 + j1, b1 + j1], 1)], 1).reshape(-1, 3))
+    return bands
+
+
+def _caps(per_ring: int, last_ring: int) -> np.ndarray:
+    """Fans from the top pole (vertex 0) to the first ring and from the bottom pole (vertex 1)
+    to the ring starting at ``last_ring``, interleaved as open3d builds them."""
+    j = np.arange(per_ring)
+    j1 = (j + 1) % per_ring
+    return np.stack([np.stack([np.zeros_like(j), 2 + j, 2 + j1], 1),
+                     np.stack([np.ones_like(j), last_ring + j1, last_ring + j], 1)], 1).reshape(-1, 3)
+
+
+def cylinder_mesh(radius: float, height: float, resolution: int, split: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Closed cylinder about the z axis, centred at the origin: the same vertices (bit for bit)
+    and triangles as open3d's ``TriangleMesh.create_cylinder``, without open3d."""
+    step, z_step = 2.0 * math.pi / resolution, height / split
+    verts = [(0.0, 0.0, height * 0.5), (0.0, 0.0, -height * 0.5)]
+    for i in range(split + 1):
+        z = height * 0.5 - z_step * i
+        verts += [(math.cos(step * j) * radius, math.sin(step * j) * radius, z)
+                  for j in range(resolution)]
+    tris = np.concatenate([_caps(resolution, 2 + resolution * split)]
+                          + _ring_bands(2, split + 1, resolution))
+    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
+
+
+def sphere_mesh(radius: float, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """UV sphere centred at the origin: the same vertices (bit for bit) and triangles as
+    open3d's ``TriangleMesh.create_sphere``, without open3d."""
+    step = math.pi / resolution
+    verts = [(0.0, 0.0, radius), (0.0, 0.0, -radius)]
+    for i in range(1, resolution):
+        a = step * i
+        verts += [(math.sin(a) * math.cos(step * j) * radius, math.sin(a) * math.sin(step * j) * radius,
+                   math.cos(a) * radius) for j in range(2 * resolution)]
+    per_ring = 2 * resolution
+    tris = np.concatenate([_caps(per_ring, 2 + per_ring * (resolution - 2))]
+                          + _ring_bands(2, resolution - 1, per_ring))
+    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
 
 
 def _cylinder(base_xy, z0: float, radius: float, height: float):
     """Upright closed cylinder standing at height ``z0`` on the point ``base_xy``."""
     split = max(1, int(round(height / 0.1)))
-    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius, height, resolution=48, split=split)
-    return _o3d_arrays(mesh, (base_xy[0], base_xy[1], z0 + height / 2))
+    verts, tris = cylinder_mesh(radius, height, 48, split)
+    return verts + np.array([base_xy[0], base_xy[1], z0 + height / 2]), tris
 
 
 def _sphere(centre, radius: float):
-    return _o3d_arrays(o3d.geometry.TriangleMesh.create_sphere(radius, resolution=24), centre)
+    verts, tris = sphere_mesh(radius, 24)
+    return verts + np.asarray(centre, dtype=np.float64), tris
 
 
 # ---------------------------------------------------------------- textures
@@ -339,29 +389,41 @@ def build_scene(seed: int) -> Scene:
     return Scene(tuple(objects), grid)
 
 
-def raycaster(scene: Scene) -> o3d.t.geometry.RaycastingScene:
-    """An open3d ray-casting scene whose geometry id k is ``scene.objects[k]``."""
-    rc = o3d.t.geometry.RaycastingScene()
-    for k, obj in enumerate(scene.objects):
-        gid = rc.add_triangles(o3d.core.Tensor(obj.vertices.astype(np.float32)),
-                               o3d.core.Tensor(obj.triangles.astype(np.uint32)))
-        assert gid == k, "geometry ids must follow the object order"
-    return rc
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit vertex normals (V, 3): the sum of the (area-weighted) normals of the triangles at each
+    vertex, accumulated in triangle order, as open3d's ``compute_vertex_normals`` does."""
+    v0, v1, v2 = (vertices[triangles[:, k]] for k in range(3))
+    face = np.cross(v1 - v0, v2 - v0)
+    acc = np.zeros_like(vertices)
+    np.add.at(acc, triangles.reshape(-1), np.repeat(face, 3, axis=0))
+    norm = np.sqrt((acc * acc).sum(axis=1, keepdims=True))
+    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
 
 
-def scene_mesh(scene: Scene) -> o3d.geometry.TriangleMesh:
-    """The whole scene as one mesh in world coordinates, with vertex normals and vertex colours
-    computed by :func:`surface_colour` (the same function the renderer uses)."""
-    meshes, colours = [], []
-    for k, obj in enumerate(scene.objects):
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(obj.vertices),
-                                      o3d.utility.Vector3iVector(obj.triangles))
-        m.compute_vertex_normals()
-        colours.append(surface_colour(scene, k, obj.vertices, np.asarray(m.vertex_normals)))
-        meshes.append(m)
-    verts, tris = _merge([(np.asarray(m.vertices), np.asarray(m.triangles)) for m in meshes])
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(tris))
-    normals = np.concatenate([np.asarray(m.vertex_normals) for m in meshes])
-    mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
-    mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(colours))
-    return mesh
+def scene_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The whole scene as one mesh in world coordinates: vertices (V, 3), triangles (T, 3) int32,
+    unit vertex normals (V, 3) and vertex colours (V, 3) in [0, 1] computed by
+    :func:`surface_colour` (the same function the renderer uses)."""
+    normals = [vertex_normals(o.vertices, o.triangles) for o in scene.objects]
+    colours = [surface_colour(scene, k, o.vertices, n) for k, (o, n) in enumerate(zip(scene.objects, normals))]
+    verts, tris = _merge([(o.vertices, o.triangles) for o in scene.objects])
+    return verts, tris, np.concatenate(normals), np.concatenate(colours)
+
+
+def write_ply(path, vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray,
+              colours: np.ndarray) -> None:
+    """Binary little-endian PLY: double x y z nx ny nz, uchar red green blue (colours in [0, 1]
+    rounded), int vertex_indices. Readable by open3d, trimesh and meshlab."""
+    vert = np.empty(len(vertices), dtype=[("p", "<f8", 3), ("n", "<f8", 3), ("c", "u1", 3)])
+    vert["p"], vert["n"] = vertices, normals
+    vert["c"] = np.round(np.clip(colours, 0.0, 1.0) * 255.0).astype(np.uint8)
+    face = np.empty(len(triangles), dtype=[("k", "u1"), ("i", "<i4", 3)])
+    face["k"], face["i"] = 3, triangles
+    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}"]
+    head += [f"property double {a}" for a in ("x", "y", "z", "nx", "ny", "nz")]
+    head += [f"property uchar {c}" for c in ("red", "green", "blue")]
+    head += [f"element face {len(triangles)}", "property list uchar int vertex_indices", "end_header"]
+    with open(path, "wb") as f:
+        f.write(("\n".join(head) + "\n").encode("ascii"))
+        f.write(vert.tobytes())
+        f.write(face.tobytes())

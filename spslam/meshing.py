@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import warnings
 from typing import Callable, Sequence
 
 import numpy as np
@@ -33,7 +34,8 @@ from skimage.measure import marching_cubes
 from .recon_metrics import visible_faces
 from .volume import pack_coords, point_voxels, unpack_keys
 
-__all__ = ["extract_mesh", "cull_mesh", "clean_mesh", "submesh", "CULL_RULES"]
+__all__ = ["extract_mesh", "cull_mesh", "clean_mesh", "clean_mesh_numpy", "mesh_cleaner", "submesh",
+           "CULL_RULES"]
 
 CULL_RULES = ("frustum", "frustum+depth")
 """Culling rules of :func:`cull_mesh`."""
@@ -259,7 +261,13 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
     Raises:
         RuntimeError off the main thread: pymeshlab corrupts the heap there (the process aborts
         later, far from the cause); run it in a process of its own, as the batch does.
+
+    Where pymeshlab is not installed (the GPU bench machine), :func:`clean_mesh_numpy` does the
+    same steps except decimation (see :func:`mesh_cleaner`).
     """
+    if mesh_cleaner() == "numpy":
+        return clean_mesh_numpy(vertices, faces, colours, min_component_faces,
+                                min_component_diameter, decimate_to)
     if threading.current_thread() is not threading.main_thread():
         raise RuntimeError("clean_mesh must run on the main thread (pymeshlab corrupts the heap "
                            f"off it); called from thread {threading.current_thread().name!r}")
@@ -300,3 +308,109 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
     out_c = np.round(np.clip(m.vertex_color_matrix()[:, :3], 0, 1) * 255.0).astype(np.uint8)
     return (m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int64), out_c,
             removed)
+
+
+_CLEANER: dict[str, str] = {}
+
+
+def mesh_cleaner() -> str:
+    """The cleaner :func:`clean_mesh` uses: "pymeshlab" when it can be imported, else "numpy"
+    (with one warning)."""
+    if "name" not in _CLEANER:
+        try:
+            import pymeshlab  # noqa: F401
+        except ImportError:
+            warnings.warn("pymeshlab is not installed: meshes are cleaned by the numpy cleaner "
+                          "(no decimation)", stacklevel=2)
+            _CLEANER["name"] = "numpy"
+        else:
+            _CLEANER["name"] = "pymeshlab"
+    return _CLEANER["name"]
+
+
+def _edge_faces(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For the 3F edge uses of the faces (F, 3): the edge id (3F,) and the face (3F,)."""
+    e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, edge = np.unique(e, axis=0, return_inverse=True)
+    return edge.reshape(-1), np.repeat(np.arange(len(faces)), 3)
+
+
+def _components(faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the faces (F, 3), faces joined by a shared edge: (count, label (F,))."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edge, face = _edge_faces(faces)
+    incidence = coo_matrix((np.ones(len(edge)), (face, edge))).tocsr()
+    return connected_components(incidence @ incidence.T, directed=False)
+
+
+def clean_mesh_numpy(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
+                     min_component_faces: int = 50, min_component_diameter: float | None = None,
+                     decimate_to: int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """:func:`clean_mesh` without pymeshlab: same arguments, order of steps and result keys.
+    Exact duplicate vertices are merged (the first kept; faces that collapse are dropped),
+    components (faces joined by a shared edge) with fewer than ``min_component_faces`` faces or a
+    bounding-box diagonal below ``min_component_diameter`` are removed with their vertices, at every edge shared by more than two faces
+    the smallest are removed until two remain (as pymeshlab does; equal areas: the lower index
+    first), unreferenced vertices are dropped.
+    ``decimate_to`` is not supported (a warning; its counts stay 0). Safe on any thread."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    c = np.asarray(colours)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or c.shape != v.shape:
+        raise ValueError(f"expected vertices (V, 3), faces (F, 3), colours (V, 3); got "
+                         f"{v.shape}, {f.shape}, {c.shape}")
+    steps = ("duplicate", "small_component", "small_diameter", "non_manifold", "unreferenced",
+             "decimation")
+    removed = {f"{name}_{what}": 0 for name in steps for what in ("vertices", "faces")}
+    c = c.astype(np.uint8)
+    if decimate_to and len(f) > decimate_to:
+        warnings.warn("the numpy mesh cleaner does not decimate", stacklevel=2)
+    if len(f) == 0:
+        return v, f, c, removed
+    nv, nf = len(v), len(f)
+    _, first, inverse = np.unique(v, axis=0, return_index=True, return_inverse=True)
+    kept = np.sort(first)  # the first vertex of every position, in the original order
+    new_of_kept = np.empty(len(v), np.int64)
+    new_of_kept[kept] = np.arange(len(kept))
+    f = new_of_kept[first[inverse.reshape(-1)]][f]
+    v, c = v[kept], c[kept]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    removed["duplicate_vertices"], removed["duplicate_faces"] = nv - len(v), nf - len(f)
+    if min_component_faces and len(f):
+        nf = len(f)
+        n, label = _components(f)
+        f = f[np.bincount(label, minlength=n)[label] >= min_component_faces]
+        removed["small_component_faces"] = nf - len(f)
+        v, c, f, removed["small_component_vertices"] = _drop_unreferenced(v, c, f)
+    if min_component_diameter and len(f):
+        nf = len(f)
+        n, label = _components(f)
+        corner_label, corners = np.repeat(label, 3), v[f.reshape(-1)]
+        lo, hi = np.full((n, 3), np.inf), np.full((n, 3), -np.inf)
+        np.minimum.at(lo, corner_label, corners)
+        np.maximum.at(hi, corner_label, corners)
+        f = f[np.linalg.norm(hi - lo, axis=1)[label] >= min_component_diameter]
+        removed["small_diameter_faces"] = nf - len(f)
+        v, c, f, removed["small_diameter_vertices"] = _drop_unreferenced(v, c, f)
+    if len(f):
+        nf = len(f)
+        edge, face = _edge_faces(f)
+        area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+        order = np.lexsort((-face, -area[face], edge))  # per edge: the largest faces first
+        rank = np.arange(len(order)) - np.searchsorted(edge[order], edge[order], side="left")
+        bad = np.zeros(len(f), bool)
+        bad[face[order][rank >= 2]] = True
+        f = f[~bad]
+        removed["non_manifold_faces"] = nf - len(f)
+    v, c, f, removed["unreferenced_vertices"] = _drop_unreferenced(v, c, f)
+    return v, f, c, removed
+
+
+def _drop_unreferenced(v: np.ndarray, c: np.ndarray, f: np.ndarray):
+    """Vertices and colours that no face uses removed, faces renumbered; and how many went."""
+    used = np.zeros(len(v), bool)
+    used[f.reshape(-1)] = True
+    return v[used], c[used], (np.cumsum(used) - 1)[f], int(len(v) - used.sum())

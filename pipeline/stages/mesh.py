@@ -6,7 +6,8 @@ Outputs (``WS/mesh/``):
 - ``mesh_raw.ply``: marching cubes over the allocated voxels, vertex colours from the colour
   decoder, before culling;
 - ``mesh.ply``: culled to what the estimated cameras observed (``mesh.cull``: frustum, or frustum
-  and a depth test against the ingested depth) and cleaned with pymeshlab;
+  and a depth test against the ingested depth) and cleaned with pymeshlab (or, where it is not
+  installed, the numpy cleaner: ``cleaner`` in mesh_stats.json);
 - ``mesh_stats.json``: vertex / face counts, the counts removed by each step, timings;
 - ``provenance.json``.
 
@@ -33,7 +34,7 @@ from pipeline.provenance import provenance, write_provenance
 from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
-from spslam.meshing import clean_mesh, cull_mesh, extract_mesh, submesh
+from spslam.meshing import clean_mesh, cull_mesh, extract_mesh, mesh_cleaner, submesh
 
 FIELD_SECTIONS = ("device", "volume", "triplane", "decoder")
 """Config sections that define the scene field the model is loaded into."""
@@ -102,7 +103,7 @@ def _build(tmp: Path, cfg: Config, model: Path, trajectory: Path, scan: Path, lo
     t3 = time.perf_counter()
     log("mesh: clean-up removed " + ", ".join(f"{k} {n}" for k, n in removed.items() if n)
         + f"; final {len(v)} vertices, {len(f)} faces")
-    stats = {"raw": raw, "culled": culled, "cleaned": removed,
+    stats = {"raw": raw, "culled": culled, "cleaned": removed, "cleaner": mesh_cleaner(),
              "final": {"vertices": int(len(v)), "faces": int(len(f))},
              "timing_s": {"extract": round(t1 - t0, 3), "cull": round(t2 - t1, 3),
                           "clean": round(t3 - t2, 3), "total": round(t3 - t0, 3)}}

@@ -207,3 +207,58 @@ def test_submesh_drops_unused_vertices():
     vs, fs, cs = submesh(v, f, np.arange(len(f)) < 2, c)
     assert len(fs) == 2 and len(vs) == len(np.unique(f[:2])) and cs.shape == vs.shape
     np.testing.assert_array_equal(vs[fs], v[f[:2]])
+
+
+# ---------------------------------------------------------------------------------------------
+# the numpy cleaner (used where pymeshlab is not installed)
+
+
+def _noisy_sphere_mesh():
+    """A marching-cubes sphere plus two small floating pieces and one non-manifold fin."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    chip, cf = _wall(3.0, 0.01, 1)  # 2 faces, far away
+    v2, f2 = _concat((v, f), (chip, cf))
+    a, b = f2[0, 0], f2[0, 1]  # a third face on the edge (a, b): non-manifold
+    v3 = np.concatenate([v2, [v2[a] * 1.02]])  # a small fin: the smallest face goes
+    f3 = np.concatenate([f2, [[a, b, len(v3) - 1]]])
+    return v3, f3, (np.arange(len(v3))[:, None] * [5, 11, 17] % 256).astype(np.uint8)
+
+
+@pytest.mark.parametrize("diameter", [None, 0.1])
+def test_numpy_cleaner_matches_pymeshlab(diameter):
+    from spslam.meshing import clean_mesh_numpy
+
+    v, f, col = _noisy_sphere_mesh()
+    v = np.concatenate([v, v[:1]])  # a duplicate of vertex 0, used by face 0 instead of it
+    col = np.concatenate([col, col[:1]])
+    f[np.flatnonzero((f == 0).any(axis=1))[0]] = np.where(
+        f[np.flatnonzero((f == 0).any(axis=1))[0]] == 0, len(v) - 1,
+        f[np.flatnonzero((f == 0).any(axis=1))[0]])
+    ref = clean_mesh(v, f, col, min_component_faces=10 if diameter is None else 0,
+                     min_component_diameter=diameter)
+    got = clean_mesh_numpy(v, f, col, min_component_faces=10 if diameter is None else 0,
+                           min_component_diameter=diameter)
+    assert got[3] == ref[3]
+    assert got[3]["duplicate_vertices"] == 1 and got[3]["non_manifold_faces"] == 1
+    assert got[3]["small_component_faces" if diameter is None else "small_diameter_faces"] == 2
+    # the same surface: the same set of triangles with the same colours at their corners
+    key = lambda vv, ff, cc: sorted(map(tuple, np.round(np.concatenate(  # noqa: E731
+        [vv[ff].reshape(len(ff), -1), cc[ff].reshape(len(ff), -1)], axis=1), 9)))
+    assert key(*got[:3]) == key(*ref[:3])
+    assert got[1].max() < len(got[0]) and len(np.unique(got[1])) == len(got[0])  # all used
+    assert len(got[0]) == len(np.unique(ref[0][np.unique(ref[1])], axis=0))
+
+
+def test_numpy_cleaner_runs_off_the_main_thread_and_is_used_without_pymeshlab(monkeypatch):
+    import threading
+
+    import spslam.meshing as meshing
+
+    monkeypatch.setattr(meshing, "_CLEANER", {"name": "numpy"})
+    v, f, col = _noisy_sphere_mesh()
+    out = []
+    t = threading.Thread(target=lambda: out.append(meshing.clean_mesh(v, f, col, 10)))
+    t.start()
+    t.join()
+    assert len(out) == 1 and out[0][3]["non_manifold_faces"] == 1

@@ -14,7 +14,8 @@ import pytest
 from pipeline import synth
 from pipeline.errors import InputError
 from pipeline.synth import SynthOptions, generate
-from pipeline.synth_scene import build_scene, raycaster
+from pipeline.synth_raycast import Open3dCaster, TorchCaster, coarse_mesh
+from pipeline.synth_scene import build_scene, cylinder_mesh, scene_mesh, sphere_mesh
 
 TINY = dict(frames=6, width=64, height=48)
 
@@ -136,7 +137,7 @@ def test_exact_render_lies_on_mesh_and_half_pixel_shift_would_not(clean, mesh_sc
     scene = build_scene(0)
     _, rc = mesh_scene
     pose = _poses(root)[3]
-    depth, rgb, cos_inc = synth.render(scene, raycaster(scene), pose, synth.pixel_rays(intr))
+    depth, rgb, cos_inc = synth.render(scene, Open3dCaster(scene), pose, synth.pixel_rays(intr))
     pts, _ = _backproject(depth, intr, pose)
     assert _dist(rc, pts).max() < 1e-5
     shifted, _ = _backproject(depth, intr, pose, shift=0.5)
@@ -156,26 +157,26 @@ def test_colour_has_gradients(clean):
 def test_path_is_smooth_and_clear():
     for seed in (0, 1):
         scene = build_scene(seed)
-        rc = raycaster(scene)
+        rc = Open3dCaster(scene)
         poses = synth.camera_poses(seed, np.arange(300) / 30.0, rc)
         step, turn = synth.path_steps(poses)
         assert step.max() < 0.02 and turn.max() < 2.0 and step.min() > 0.002
-        assert _dist(rc, poses[:, :3, 3]).min() >= 0.4
+        assert rc.distance(poses[:, :3, 3]).min() >= 0.4
         rot = poses[:, :3, :3]
         np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
         assert np.allclose(np.linalg.det(rot), 1.0)
         # the camera's down axis points roughly down the world z axis (hand-held, upright)
         assert (poses[:, 2, 1] < -0.7).all()
     # prefix property: a shorter sequence is the start of the longer one
-    short = synth.camera_poses(0, np.arange(6) / 30.0, raycaster(build_scene(0)))
-    np.testing.assert_allclose(short, synth.camera_poses(0, np.arange(300) / 30.0, raycaster(build_scene(0)))[:6])
+    short = synth.camera_poses(0, np.arange(6) / 30.0, Open3dCaster(build_scene(0)))
+    np.testing.assert_allclose(short, synth.camera_poses(0, np.arange(300) / 30.0, Open3dCaster(build_scene(0)))[:6])
 
 
 def test_seed_changes_scene_and_path():
     a, b = build_scene(0), build_scene(1)
     assert not all(np.array_equal(x.vertices, y.vertices) for x, y in zip(a.objects, b.objects))
-    pa = synth.camera_poses(0, np.arange(3) / 30.0, raycaster(a))
-    pb = synth.camera_poses(1, np.arange(3) / 30.0, raycaster(b))
+    pa = synth.camera_poses(0, np.arange(3) / 30.0, Open3dCaster(a))
+    pb = synth.camera_poses(1, np.arange(3) / 30.0, Open3dCaster(b))
     assert np.abs(pa - pb).max() > 0.05
 
 
@@ -226,3 +227,96 @@ def test_errors(tmp_path):
         SynthOptions(width=4)
     with pytest.raises(ValueError):
         SynthOptions(seed=-1)
+
+
+# ---------------------------------------------------------------- without open3d (the GPU bench)
+
+
+def test_primitives_are_open3ds_bit_for_bit():
+    for radius, res in ((0.14, 24), (0.3, 24), (1.0, 3)):
+        ref = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=res)
+        v, f = sphere_mesh(radius, res)
+        assert np.array_equal(np.asarray(ref.vertices), v) and np.array_equal(np.asarray(ref.triangles), f)
+    for radius, height, res, split in ((0.07, 0.25, 48, 2), (0.02, 1.45, 48, 14), (1.0, 2.0, 4, 2)):
+        ref = o3d.geometry.TriangleMesh.create_cylinder(radius, height, resolution=res, split=split)
+        v, f = cylinder_mesh(radius, height, res, split)
+        assert np.array_equal(np.asarray(ref.vertices), v) and np.array_equal(np.asarray(ref.triangles), f)
+
+
+def test_scene_mesh_normals_are_open3ds_and_the_ply_reads_back(clean):
+    scene = build_scene(0)
+    verts, tris, normals, colours = scene_mesh(scene)
+    for k in (0, 6, 7):  # a wall, the sofa (boxes), a cushion (sphere)
+        obj = scene.objects[k]
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(obj.vertices),
+                                      o3d.utility.Vector3iVector(obj.triangles))
+        m.compute_vertex_normals()
+        lo = sum(len(o.vertices) for o in scene.objects[:k])
+        np.testing.assert_allclose(normals[lo:lo + len(obj.vertices)], np.asarray(m.vertex_normals),
+                                   rtol=0, atol=1e-12)
+    back = o3d.io.read_triangle_mesh(str(clean[0].mesh_path))
+    np.testing.assert_array_equal(np.asarray(back.vertices), verts)
+    np.testing.assert_array_equal(np.asarray(back.triangles), tris)
+    np.testing.assert_allclose(np.asarray(back.vertex_normals), normals, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(back.vertex_colors), colours, atol=0.5 / 255 + 1e-9)
+    import trimesh
+    tm = trimesh.load(clean[0].mesh_path, process=False)
+    assert len(tm.faces) == len(tris) and tm.visual.vertex_colors.shape[0] == len(verts)
+
+
+def test_coarse_mesh_keeps_the_surface():
+    scene = build_scene(0)
+    for obj in scene.objects[:6] + scene.objects[6:8]:  # room faces, sofa, cushion
+        coarse = coarse_mesh(obj.vertices, obj.triangles)
+        fine = obj.vertices[obj.triangles]
+        area = lambda t: np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()  # noqa: E731
+        assert area(coarse) == pytest.approx(area(fine), rel=1e-9)
+        if obj.name.startswith("wall") or obj.name in ("floor", "ceiling"):
+            assert len(coarse) == 2
+        # the same orientation: the summed (area-weighted) normal is unchanged
+        normal = lambda t: np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]).sum(0)  # noqa: E731
+        np.testing.assert_allclose(normal(coarse), normal(fine), atol=1e-9)
+
+
+def test_torch_caster_agrees_with_open3d():
+    scene = build_scene(0)
+    ref, got = Open3dCaster(scene), TorchCaster(scene)
+    poses = synth.camera_poses(0, np.arange(30) / 30.0, ref)
+    np.testing.assert_array_equal(synth.camera_poses(0, np.arange(30) / 30.0, got), poses)
+    pts = np.random.default_rng(0).uniform([-2.4, -1.9, 0.1], [2.4, 1.9, 2.6], (200, 3))
+    np.testing.assert_allclose(got.distance(pts), ref.distance(pts), atol=1e-6)  # open3d: float32
+    rays = synth.pixel_rays(synth.intrinsics_for(64, 48))
+    for pose in poses[::10]:
+        d_ref, rgb_ref, cos_ref = synth.render(scene, ref, pose, rays)
+        d_got, rgb_got, cos_got = synth.render(scene, got, pose, rays)
+        png_ref, png_got = synth.depth_to_png(d_ref), synth.depth_to_png(d_got)
+        diff = np.abs(png_ref.astype(int) - png_got.astype(int))
+        assert (png_ref > 0).mean() > 0.99 and diff.max() <= 1 and (diff > 0).mean() < 0.01
+        same = diff == 0
+        np.testing.assert_allclose(d_got[same], d_ref[same], atol=2e-6)
+        np.testing.assert_allclose(rgb_got[same], rgb_ref[same], atol=2e-4)
+        np.testing.assert_allclose(cos_got[same], cos_ref[same], atol=1e-4)
+    rng = np.random.default_rng(1)  # rays from anywhere in the room, in any direction
+    o = rng.uniform([-2.4, -1.9, 0.05], [2.4, 1.9, 2.65], (2000, 3))
+    d = rng.normal(size=(2000, 3))
+    t_ref, id_ref, n_ref = ref.cast(o, d)
+    t_got, id_got, n_got = got.cast(o, d)
+    assert np.isfinite(t_got).all() and (id_got >= 0).all()  # a closed room: every ray hits
+    agree = id_got == id_ref
+    assert agree.mean() > 0.995
+    np.testing.assert_allclose(t_got[agree], t_ref[agree], rtol=1e-5, atol=1e-5)
+    # normals to open3d's float32; a ray exactly on an edge may pick the other face's normal
+    assert (np.abs(n_got - n_ref).max(axis=1)[agree] < 1e-4).mean() > 0.998
+    t, gid, _ = got.cast(np.array([[0, 0, 10.0]]), np.array([[0, 0, 1.0]]))  # outside, away
+    assert np.isinf(t[0]) and gid[0] == -1
+
+
+def test_generate_with_the_torch_caster(clean, tmp_path):
+    res = generate(tmp_path / "torch", SynthOptions(**TINY), raycaster="torch")
+    assert json.loads((res.root / "synth.json").read_text())["raycaster"] == "torch"
+    assert json.loads((clean[0].root / "synth.json").read_text())["raycaster"] == "open3d"
+    assert (res.root / "groundtruth.txt").read_text() == (clean[0].root / "groundtruth.txt").read_text()
+    assert (res.root / "mesh.ply").read_bytes() == (clean[0].root / "mesh.ply").read_bytes()
+    for i in range(TINY["frames"]):
+        diff = np.abs(_depth(res.root, i).astype(int) - _depth(clean[0].root, i).astype(int))
+        assert diff.max() <= 1 and (diff > 0).mean() < 0.01
