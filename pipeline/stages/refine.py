@@ -161,7 +161,12 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
 
     def body(tmp: Path, key: str) -> dict:
         setup_torch(cfg)
+        device = torch.device(cfg.device)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
         summary = _optimise(tmp, ws, cfg, ws.checkpoint_dir("refine", key), log)
+        if device.type == "cuda":  # peak of this stage's allocations on the device, MiB
+            summary["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
         write_stage_provenance(tmp, "refine", scfg, inputs, key, {"summary": summary})
         log(f"refine: {summary['iterations']} iterations over {summary['frames']} frames, "
             f"loss {summary['loss_before']:.5f} -> {summary['loss_after']:.5f}, "

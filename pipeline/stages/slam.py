@@ -178,6 +178,8 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
 
     def body(tmp: Path, key: str) -> dict:
         setup_torch(cfg)
+        if torch.device(cfg.device).type == "cuda":
+            torch.cuda.reset_peak_memory_stats(torch.device(cfg.device))
         reader = ScanReader(scan)
         ckpt_dir = ws.checkpoint_dir("slam", key)
         t0 = time.perf_counter()
@@ -185,7 +187,7 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
         wall = time.perf_counter() - t0
         summary = _write_outputs(tmp, slam, timestamps)
         summary["loop_s"] = round(wall, 2)
-        if slam.device.type == "cuda":  # peak of this process's allocations on the device, MiB
+        if slam.device.type == "cuda":  # peak of this stage's allocations on the device, MiB
             summary["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(slam.device) / 2**20,
                                            1)
         write_provenance(tmp / ARTIFACTS["slam"]["provenance"],
