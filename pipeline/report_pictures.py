@@ -28,7 +28,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import open3d as o3d  # noqa: E402
 
 __all__ = ["View", "vertex_distances", "up_direction", "overview_views", "render_mesh",
            "error_colours", "mesh_error_views", "plot_mesh_views", "plot_frames"]
@@ -61,7 +60,19 @@ class View:
         return np.broadcast_to(self.pose[:3, 3], d.shape).copy(), d
 
 
-def _scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.RaycastingScene:
+def have_open3d() -> bool:
+    """Whether open3d (the ray caster of these pictures) can be imported."""
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _scene(vertices: np.ndarray, faces: np.ndarray):
+    """An open3d ``RaycastingScene`` of the mesh."""
+    import open3d as o3d
+
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
                         o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
@@ -74,6 +85,8 @@ def vertex_distances(vertices, ref_vertices, ref_faces) -> np.ndarray:
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if len(vertices) == 0:
         return np.zeros(0)
+    import open3d as o3d
+
     scene = _scene(ref_vertices, ref_faces)
     q = o3d.core.Tensor(vertices.astype(np.float32))
     return scene.compute_distance(q).numpy().astype(np.float64)
@@ -147,6 +160,8 @@ def render_mesh(vertices, faces, colours, view: View, max_layers: int = 8
     hit = np.zeros(len(d), dtype=bool)
     if len(faces) == 0:
         return _image(out, hit, view)
+    import open3d as o3d
+
     scene = _scene(vertices, faces)
     eps = 1e-5 * max(float(np.ptp(vertices, axis=0).max()), 1e-3)
     active = np.arange(len(d))
@@ -186,10 +201,13 @@ def error_colours(dist_m, vmax_m: float) -> np.ndarray:
 
 
 def mesh_error_views(vertices, faces, ref_vertices, ref_faces, camera_poses=None,
-                     size=VIEW_SIZE) -> dict:
+                     size=VIEW_SIZE) -> dict | None:
     """The mesh coloured by each vertex's distance to the reference mesh, from
     :func:`overview_views`. Returns ``{"views": [(name, (H, W, 3) uint8)], "vmax_m": colour
-    scale top (95th percentile of the vertex errors), "p50_m", "max_m"}``."""
+    scale top (95th percentile of the vertex errors), "p50_m", "max_m"}``, or None where open3d
+    is not installed (the GPU bench machine)."""
+    if not have_open3d():
+        return None
     dist = vertex_distances(vertices, ref_vertices, ref_faces)
     vmax = float(np.percentile(dist, 95)) if len(dist) else 0.0
     vmax = vmax if vmax > 0 else max(float(dist.max(initial=0.0)), 1e-4)

@@ -263,7 +263,7 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
         later, far from the cause); run it in a process of its own, as the batch does.
 
     Where pymeshlab is not installed (the GPU bench machine), :func:`clean_mesh_numpy` does the
-    same steps except decimation (see :func:`mesh_cleaner`).
+    same steps, decimating by vertex clustering (see :func:`mesh_cleaner`).
     """
     if mesh_cleaner() == "numpy":
         return clean_mesh_numpy(vertices, faces, colours, min_component_faces,
@@ -321,7 +321,7 @@ def mesh_cleaner() -> str:
             import pymeshlab  # noqa: F401
         except ImportError:
             warnings.warn("pymeshlab is not installed: meshes are cleaned by the numpy cleaner "
-                          "(no decimation)", stacklevel=2)
+                          "(vertex-clustering decimation)", stacklevel=2)
             _CLEANER["name"] = "numpy"
         else:
             _CLEANER["name"] = "pymeshlab"
@@ -350,12 +350,13 @@ def clean_mesh_numpy(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarra
                      decimate_to: int | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
     """:func:`clean_mesh` without pymeshlab: same arguments, order of steps and result keys.
-    Exact duplicate vertices are merged (the first kept; faces that collapse are dropped),
+    Exact duplicate vertices are merged (the first kept; faces that collapse are dropped);
     components (faces joined by a shared edge) with fewer than ``min_component_faces`` faces or a
-    bounding-box diagonal below ``min_component_diameter`` are removed with their vertices, at every edge shared by more than two faces
-    the smallest are removed until two remain (as pymeshlab does; equal areas: the lower index
-    first), unreferenced vertices are dropped.
-    ``decimate_to`` is not supported (a warning; its counts stay 0). Safe on any thread."""
+    bounding-box diagonal below ``min_component_diameter`` are removed with their vertices; at
+    every edge shared by more than two faces the smallest go until two remain (as pymeshlab
+    does; equal areas: the lower index first); unreferenced vertices are dropped. Decimation to
+    ``decimate_to`` faces is vertex clustering (:func:`_cluster_decimate`), coarser than
+    pymeshlab's quadric edge collapse. Safe on any thread."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     c = np.asarray(colours)
@@ -366,8 +367,6 @@ def clean_mesh_numpy(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarra
              "decimation")
     removed = {f"{name}_{what}": 0 for name in steps for what in ("vertices", "faces")}
     c = c.astype(np.uint8)
-    if decimate_to and len(f) > decimate_to:
-        warnings.warn("the numpy mesh cleaner does not decimate", stacklevel=2)
     if len(f) == 0:
         return v, f, c, removed
     nv, nf = len(v), len(f)
@@ -397,16 +396,65 @@ def clean_mesh_numpy(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarra
         v, c, f, removed["small_diameter_vertices"] = _drop_unreferenced(v, c, f)
     if len(f):
         nf = len(f)
-        edge, face = _edge_faces(f)
-        area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-        order = np.lexsort((-face, -area[face], edge))  # per edge: the largest faces first
-        rank = np.arange(len(order)) - np.searchsorted(edge[order], edge[order], side="left")
-        bad = np.zeros(len(f), bool)
-        bad[face[order][rank >= 2]] = True
-        f = f[~bad]
+        f = _drop_non_manifold(v, f)
         removed["non_manifold_faces"] = nf - len(f)
     v, c, f, removed["unreferenced_vertices"] = _drop_unreferenced(v, c, f)
+    if decimate_to and len(f) > decimate_to:
+        nv, nf = len(v), len(f)
+        v, f, c = _cluster_decimate(v, f, c, int(decimate_to))
+        f = _drop_non_manifold(v, f)
+        v, c, f, _ = _drop_unreferenced(v, c, f)
+        removed["decimation_vertices"], removed["decimation_faces"] = nv - len(v), nf - len(f)
     return v, f, c, removed
+
+
+def _drop_non_manifold(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """The faces without those that make an edge non-manifold: at every edge shared by more than
+    two faces the smallest go until two remain (equal areas: the lower index first)."""
+    if len(f) == 0:
+        return f
+    edge, face = _edge_faces(f)
+    area = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    order = np.lexsort((-face, -area[face], edge))  # per edge: the largest faces first
+    rank = np.arange(len(order)) - np.searchsorted(edge[order], edge[order], side="left")
+    bad = np.zeros(len(f), bool)
+    bad[face[order][rank >= 2]] = True
+    return f[~bad]
+
+
+def _cluster_decimate(v: np.ndarray, f: np.ndarray, c: np.ndarray, target: int):
+    """Vertex-clustering decimation to at most ``target`` faces: vertices are merged per cell of
+    a cubic grid (position and colour: the cell's mean), faces that collapse or repeat are
+    dropped; the largest cell (bisected over 20 steps) that meets the target is used. Coarser than
+    pymeshlab's quadric edge collapse, which it stands in for."""
+    def cluster(cell: float):
+        _, label = np.unique(np.floor(v / cell).astype(np.int64), axis=0, return_inverse=True)
+        label = label.reshape(-1)
+        g = label[f]
+        g = g[(g[:, 0] != g[:, 1]) & (g[:, 1] != g[:, 2]) & (g[:, 0] != g[:, 2])]
+        _, first = np.unique(np.sort(g, axis=1), axis=0, return_index=True)
+        return label, g[np.sort(first)]
+
+    ext = float(np.ptp(v, axis=0).max()) or 1.0
+    lo, hi = 0.0, ext  # a cell of the mesh's size leaves (almost) nothing
+    best = None
+    for _ in range(20):
+        mid = (lo + hi) / 2
+        label, g = cluster(mid)
+        if len(g) <= target:
+            hi, best = mid, (label, g)
+        else:
+            lo = mid
+    if best is None:
+        best = cluster(hi)
+    label, g = best
+    n = label.max() + 1
+    count = np.bincount(label, minlength=n)[:, None]
+    pos = np.zeros((n, 3))
+    np.add.at(pos, label, v)
+    col = np.zeros((n, 3))
+    np.add.at(col, label, c.astype(np.float64))
+    return pos / count, g, np.round(col / count).astype(np.uint8)
 
 
 def _drop_unreferenced(v: np.ndarray, c: np.ndarray, f: np.ndarray):

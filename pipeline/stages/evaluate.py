@@ -194,6 +194,9 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
                                               seed, no_cameras_why, up_poses)
         if pictures is not None:
             pictures["mesh_views"] = views
+        if views is None:
+            out["warnings"].append("the report's mesh pictures were skipped: open3d, their ray "
+                                   "caster, is not installed")
         if options.cull_gt and cameras is None:
             out["warnings"].append(culling_warning(no_cameras_why))
     return out

@@ -262,3 +262,18 @@ def test_numpy_cleaner_runs_off_the_main_thread_and_is_used_without_pymeshlab(mo
     t.start()
     t.join()
     assert len(out) == 1 and out[0][3]["non_manifold_faces"] == 1
+
+
+def test_numpy_cleaner_decimates_to_the_target_on_the_surface():
+    from spslam.meshing import clean_mesh_numpy
+
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.5)  # 20480 faces
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    col = np.full_like(v, 200, dtype=np.uint8)
+    vo, fo, co, removed = clean_mesh_numpy(v, f, col, min_component_faces=0, decimate_to=2000)
+    assert 1000 <= len(fo) <= 2000 and removed["decimation_faces"] == len(f) - len(fo)
+    assert removed["decimation_vertices"] == len(v) - len(vo) and (co == 200).all()
+    r = np.linalg.norm(vo, axis=1)
+    assert np.abs(r - 0.5).max() < 0.02  # the merged vertices stay near the sphere
+    out = trimesh.Trimesh(vo, fo, process=False)
+    assert abs(out.area - mesh.area) / mesh.area < 0.05
