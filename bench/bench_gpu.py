@@ -3,7 +3,8 @@ refine -> mesh -> texture -> eval with ``--device cuda``, measured.
 
 Steps: generate a 300-frame 640x480 scene with the torch ray caster on the device (the GPU machine
 has no open3d), run the stage chain in a fresh workspace with the ``synthetic`` recipe and the
-scene's ground-truth mesh, and write ``gpu-<date>-<gpu>.json`` / ``.md`` into the results folder:
+scene's ground-truth mesh, and write ``gpu-<date>-<gpu>.json`` / ``.md`` into the results folder
+(``cpu-reference-for-gpu-<date>-<host>`` for a CPU run):
 fps of the SLAM pass, tracking and mapping ms per iteration, refine time, peak GPU memory per
 stage, the stages' wall times, ATE and F1, beside the CPU numbers of the same scene
 (``--cpu-reference``, a results JSON of this script run with ``--device cpu``) with the tolerance
@@ -231,7 +232,9 @@ def main() -> int:
     stamp = time.strftime("%Y-%m-%d")
     name = _device_name(torch, args.device)
     args.out.mkdir(parents=True, exist_ok=True)
-    base = args.out / f"gpu-{stamp}-{_slug(name)}"
+    # a CPU run is the reference of a GPU run (or the script's check), never a GPU result
+    base = args.out / (f"gpu-{stamp}-{_slug(name)}" if args.device.startswith("cuda")
+                       else f"cpu-reference-for-gpu-{stamp}-{_slug(platform.node())}")
     sets = [f"device={args.device}", *args.sets]
     res = {"benchmark": "gpu", "date": stamp, "time": time.strftime("%H:%M:%S %Z"),
            "host": platform.node(), "device": args.device, "device_name": name,

@@ -23,6 +23,7 @@ from torch import Tensor, nn
 
 from .config import Config, MappingConfig
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
+from .gather import sync_free
 from .triplane import Triplane
 from .volume import (CORNER_OFFSETS, SparseVolume, dilate_keys, pack_coords, point_voxels,
                      unpack_keys)
@@ -115,9 +116,16 @@ class SceneField(nn.Module):
     def geometry(self, points: Tensor) -> tuple[Tensor, Tensor]:
         """Normalised TSDF (N,) (1, without gradient, outside allocated voxels) and valid (N,).
 
-        The decoder runs only on the valid points."""
+        The decoder runs only on the valid points (on every point, without a host sync, where
+        :func:`spslam.gather.sync_free`: the same values)."""
         if points.ndim != 2 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {tuple(points.shape)}")
+        if sync_free(points):
+            emb, valid = self.volume.query_dense(points)
+            safe = torch.where(valid[:, None], points, torch.zeros_like(points)).to(emb)
+            x = torch.cat([emb, point_features(safe, self.point_input, self.volume.voxel_size)], -1)
+            t = torch.tanh(self.geo_decoder(x)[:, 0])
+            return torch.where(valid, t, torch.ones_like(t)), valid
         emb, idx, valid = self.volume.query_valid(points)
         p = point_features(points.to(emb).index_select(0, idx), self.point_input,
                            self.volume.voxel_size)

@@ -11,6 +11,17 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+SYNC_FREE: bool | None = None
+"""The sync-free (dense) query paths of the field and the renderer: None uses them for CUDA
+tensors only (where a host sync per query costs more than the work it saves), True / False forces
+them on or off (tests compare the two). On the CPU the compact paths (only the samples that need
+it are decoded) are faster and are the reference."""
+
+
+def sync_free(t: Tensor) -> bool:
+    """Whether queries of ``t`` take the sync-free paths (see :data:`SYNC_FREE`)."""
+    return t.is_cuda if SYNC_FREE is None else SYNC_FREE
+
 
 class _WeightedGather(torch.autograd.Function):
     @staticmethod

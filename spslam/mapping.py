@@ -74,22 +74,24 @@ class JointOptimisation:
         self.optimizer = torch.optim.Adam(groups, fused=True)
         self.per_frame = max(1, int(pixels) // max(self.frame_ids.numel(), 1))
         self.row_of_movable = torch.cumsum(self.movable.long(), 0) - 1
+        # the same on the poses' device, so that a ray's pose is found without a host sync
+        self._movable_dev = self.movable.to(self.fixed.device)
+        self._row_dev = self.row_of_movable.to(self.fixed.device)
 
     def _ray_poses(self, fidx: Tensor) -> Tensor:
         if self.pose_param is None:
             return self.fixed[fidx]
-        sel = torch.where(self.movable[fidx], self.row_of_movable[fidx], 0)
-        return torch.where(self.movable[fidx, None].to(self.fixed.device), self.pose_param[sel],
-                           self.fixed[fidx])
+        sel = torch.where(self._movable_dev[fidx], self._row_dev[fidx], 0)
+        return torch.where(self._movable_dev[fidx, None], self.pose_param[sel], self.fixed[fidx])
 
-    def iteration(self, gen: torch.Generator, timers: Timers = NULL_TIMERS) -> float | None:
-        """One optimiser step on freshly drawn rays; its loss, or None when no frame has pixels.
-        The forward, backward and optimiser times go to ``timers``."""
+    def iteration(self, gen: torch.Generator, timers: Timers = NULL_TIMERS) -> Tensor | None:
+        """One optimiser step on freshly drawn rays; its loss (a detached scalar on the device:
+        reading it is the caller's host sync), or None when no frame has pixels. The forward,
+        backward and optimiser times go to ``timers``."""
         with timers.section("map_sample"):
             fidx, uv, rgb, depth = self.pixeldb.sample(self.frame_ids, self.per_frame, gen)
             if fidx.numel() == 0:
                 return None
-            fidx = fidx.cpu()
             z = ray_samples(depth, self.cfg, gen)
 
         def loss_fn(lo: int, hi: int) -> Tensor:
@@ -105,7 +107,7 @@ class JointOptimisation:
                                 "map")
         with timers.section("map_optimiser"):
             self.optimizer.step()
-        return float(loss)
+        return loss
 
     def write_poses(self, poses: Tensor) -> None:
         """Copy the optimised poses, quaternions normalised (qw >= 0), into rows ``frame_ids`` of
@@ -156,4 +158,5 @@ def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tenso
             break
         losses.append(loss)
     joint.write_poses(poses)
+    losses = [float(v) for v in torch.stack(losses).cpu()] if losses else []  # one host sync
     return MapResult(losses, int(joint.frame_ids.numel()))

@@ -94,7 +94,7 @@ class Refinement:
             loss = self.joint.iteration(self.gen)
             if loss is None:
                 break
-            self.losses.append(loss)
+            self.losses.append(float(loss))
             self.iteration += 1
             if on_iteration is not None:
                 on_iteration(self.iteration)

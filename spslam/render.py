@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from .config import Config
+from .gather import sync_free
 
 __all__ = ["sample_along_rays", "ray_samples", "bell_weights", "render_rays"]
 
@@ -128,9 +129,12 @@ def render_rays(field, origins: Tensor, dirs: Tensor, depth: Tensor, cfg: Config
     tsdf, valid = tsdf.reshape(n, s), valid.reshape(n, s)
     w = bell_weights(tsdf, z.to(tsdf.dtype), tr)
     mask = w > r.color_min_weight
-    need = torch.nonzero(mask.reshape(-1)).squeeze(1)
-    rgb = torch.zeros(n * s, 3, dtype=w.dtype, device=w.device)
-    rgb = rgb.index_put((need,), field.color(pts.reshape(-1, 3).index_select(0, need)))
+    if sync_free(w):  # every sample's colour (masked below): no host sync for the compaction
+        rgb = field.color(pts.reshape(-1, 3)).to(w.dtype)
+    else:
+        need = torch.nonzero(mask.reshape(-1)).squeeze(1)
+        rgb = torch.zeros(n * s, 3, dtype=w.dtype, device=w.device)
+        rgb = rgb.index_put((need,), field.color(pts.reshape(-1, 3).index_select(0, need)))
     w_c = w * mask.to(w.dtype)
     scale = w.sum(dim=1) / (w_c.sum(dim=1) + 1e-12)
     return {

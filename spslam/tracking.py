@@ -113,7 +113,8 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
     quat = init[3:].detach().clone().requires_grad_(True)
     opt = torch.optim.Adam([{"params": [quat], "lr": tc.lr_rot},
                             {"params": [trans], "lr": tc.lr_trans}])
-    best_loss, best_pose, losses = float("inf"), init.detach().clone(), []
+    # the best loss and pose stay on the device (no host sync per iteration); read once at the end
+    best_loss, best_pose, values = None, init.detach().clone(), []
     uv = sampler.sample(tc.pixels, gen)
     with frozen(field):
         for it in range(iters):
@@ -128,14 +129,18 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
             pose = torch.cat([trans, quat]).detach()
             last = it == iters - 1  # the pose a last step would give is never a candidate
             opt.zero_grad(set_to_none=True)
-            value = float(grouped_backward(uv.shape[0], cfg.slam.ray_groups, loss_fn,
-                                           [trans, quat], timers, "track", backward=not last))
-            losses.append(value)
-            if value < best_loss:
-                best_loss, best_pose = value, pose.clone()
+            value = grouped_backward(uv.shape[0], cfg.slam.ray_groups, loss_fn, [trans, quat],
+                                     timers, "track", backward=not last)
+            values.append(value)
+            if best_loss is None:
+                best_loss = torch.full_like(value, float("inf"))
+            better = value < best_loss
+            best_loss = torch.where(better, value, best_loss)
+            best_pose = torch.where(better, pose, best_pose)
             if not last:
                 with timers.section("track_optimiser"):
                     opt.step()
     q = best_pose[3:] / best_pose[3:].norm()
     best_pose = torch.cat([best_pose[:3], torch.where(q[3] < 0, -q, q)])
-    return TrackResult(best_pose, best_loss, losses)
+    losses = [float(v) for v in torch.stack(values).cpu()]
+    return TrackResult(best_pose, float(best_loss), losses)

@@ -36,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from . import native
-from .gather import weighted_gather
+from .gather import sync_free, weighted_gather
 from .keys import COORD_LIMIT, CORNER_OFFSETS, pack_coords, unpack_keys
 from .voxel_index import VoxelIndex, complete_voxels
 
@@ -229,6 +229,22 @@ class SparseVolume(nn.Module):
         feat, idx, valid = self.query_valid(points)
         out = feat.new_zeros(points.shape[0], self.embed_dim)
         return out.index_put((idx,), feat), valid
+
+    def query_dense(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`query` without a host sync (no compaction of the valid points): feat (N, D),
+        zeros where invalid, and valid (N,). Invalid points take no gradient (their weights are
+        zero and their fractions replaced by 0, so a non-finite point cannot spread NaN)."""
+        base, frac, finite = point_voxels(points, self.voxel_size)
+        vox = self._voxel_index()
+        if len(vox) == 0 or points.shape[0] == 0:
+            valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+            return self.embeddings.new_zeros(points.shape[0], self.embed_dim) + 0 * frac.sum(), valid
+        pos = vox.find(base)
+        valid = (pos >= 0) & finite
+        rows = vox.rows.index_select(0, pos.clamp_min(0))  # (N, 8)
+        frac = torch.where(finite[:, None], frac, torch.zeros_like(frac))
+        w = torch.where(valid[:, None], trilinear_weights(frac), 0.0)
+        return weighted_gather(self.embeddings, rows, w), valid
 
     def query_valid(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`query` computed for the valid points only (most ray samples lie in free space,

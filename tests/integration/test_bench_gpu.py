@@ -26,7 +26,7 @@ def _bench(tmp_path: Path, *extra: str) -> subprocess.CompletedProcess:
 def test_gpu_bench_runs_on_the_cpu_without_open3d_and_pymeshlab(tmp_path):
     done = _bench(tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
-    files = sorted((tmp_path / "results").glob("gpu-*"))
+    files = sorted((tmp_path / "results").glob("cpu-reference-for-gpu-*"))
     assert [f.suffix for f in files] == [".json", ".md"]
     res = json.loads(files[0].read_text())
     assert res["step"] == "done" and res["device"] == "cpu" and "error" not in res
@@ -61,4 +61,4 @@ def test_gpu_bench_refuses_cuda_without_a_gpu(tmp_path):
                            "cuda", "--out", str(tmp_path)], capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 2 and "sees no CUDA GPU" in done.stderr
-    assert "Traceback" not in done.stderr and not list(tmp_path.glob("gpu-*"))
+    assert "Traceback" not in done.stderr and not list(tmp_path.glob("*.json"))
