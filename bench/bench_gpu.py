@@ -97,13 +97,33 @@ class SyncCounter:
             if "synchroniz" not in str(message):
                 return original_show(message, category, filename, lineno, file, line)
             self.by_section[self._stack[-1] if self._stack else "outside the loop"] += 1
-            ours = [f for f in traceback.extract_stack()[:-1]
-                    if "/spslam/" in f.filename or "/pipeline/" in f.filename]
-            where = ours[-1] if ours else None
-            self.by_line[f"{Path(where.filename).parent.name}/{Path(where.filename).name}:"
-                         f"{where.lineno}" if where else f"{filename}:{lineno}"] += 1
+            try:  # never let the bookkeeping break the run it measures
+                ours = [f for f in traceback.extract_stack()[:-1]
+                        if "/spslam/" in f.filename or "/pipeline/" in f.filename]
+                where = (f"{Path(ours[-1].filename).parent.name}/{Path(ours[-1].filename).name}:"
+                         f"{ours[-1].lineno}") if ours else f"{filename}:{lineno}"
+            except Exception:  # noqa: BLE001
+                where = f"{filename}:{lineno}"
+            self.by_line[where] += 1
             return None
 
+        # the forward and backward passes are timed by grouped_backward (Timers.add, not a
+        # section): wrap it where the loop calls it, as "<prefix>_forward_backward"
+        from spslam import mapping, tracking
+
+        wrapped = {}
+        for mod in (tracking, mapping):
+            original = wrapped[mod] = mod.grouped_backward
+
+            def grouped(*a, _original=original, **kw):
+                prefix = kw.get("prefix", a[5] if len(a) > 5 else "map")
+                counter._stack.append(f"{prefix}_forward_backward")
+                try:
+                    return _original(*a, **kw)
+                finally:
+                    counter._stack.pop()
+
+            mod.grouped_backward = grouped
         timing.Timers.section = section
         warnings.showwarning = show
         torch.cuda.set_sync_debug_mode("warn")
@@ -115,6 +135,8 @@ class SyncCounter:
         finally:
             torch.cuda.set_sync_debug_mode("default")
             timing.Timers.section, warnings.showwarning = original_section, original_show
+            for mod, original in wrapped.items():
+                mod.grouped_backward = original
 
     def summary(self, track_iters: int, map_iters: int) -> dict:
         track = sum(n for s, n in self.by_section.items() if s.startswith("track"))

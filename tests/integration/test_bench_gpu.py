@@ -62,3 +62,41 @@ def test_gpu_bench_refuses_cuda_without_a_gpu(tmp_path):
                           timeout=300)
     assert done.returncode == 2 and "sees no CUDA GPU" in done.stderr
     assert "Traceback" not in done.stderr and not list(tmp_path.glob("*.json"))
+
+
+def test_sync_counter_attributes_warnings_to_loop_sections(monkeypatch):
+    """The CUDA sync counter (exercised without a GPU: the sync warnings are emitted by hand)."""
+    import warnings
+
+    import torch
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    from bench_gpu import SyncCounter
+
+    from spslam import mapping, tracking
+    from spslam.timing import Timers
+
+    monkeypatch.setattr(torch.cuda, "set_sync_debug_mode", lambda mode: None)
+    original = tracking.grouped_backward
+
+    def fake(n, groups, loss_fn, params, timers=None, prefix="map", backward=True):
+        warnings.warn("called a synchronizing CUDA operation", UserWarning)
+        return torch.zeros(())
+
+    monkeypatch.setattr(tracking, "grouped_backward", fake)
+    monkeypatch.setattr(mapping, "grouped_backward", fake)
+    counter = SyncCounter()
+    with counter.counting(torch):
+        tracking.grouped_backward(1, 1, None, [], Timers(), "track")
+        tracking.grouped_backward(1, 1, None, [], Timers(), "track")
+        mapping.grouped_backward(1, 1, None, [], Timers(), "map")
+        with Timers().section("map_optimiser"):
+            warnings.warn("called a synchronizing CUDA operation", UserWarning)
+        warnings.warn("called a synchronizing CUDA operation", UserWarning)
+        warnings.warn("something else", UserWarning)  # not counted
+    assert tracking.grouped_backward is fake and original is not fake  # restored afterwards
+    s = counter.summary(track_iters=2, map_iters=1)
+    assert s["by_section"] == {"track_forward_backward": 2, "map_forward_backward": 1,
+                               "map_optimiser": 1, "outside the loop": 1}
+    assert s["per_tracking_iteration"] == 1.0 and s["per_mapping_iteration"] == 2.0
+    assert sum(s["top_lines"].values()) == 5
