@@ -1,7 +1,8 @@
 """Deterministic synthetic RGB-D sequences in TUM RGB-D layout, with exact ground truth.
 
-A seeded room (:mod:`pipeline.synth_scene`) is ray cast on the CPU with open3d from a smooth
-hand-held camera path. Conventions, shared with the rest of the project:
+A seeded room (:mod:`pipeline.synth_scene`) is ray cast (:mod:`pipeline.synth_raycast`: open3d on
+the CPU, or torch on any device where open3d is missing) from a smooth hand-held camera path.
+Conventions, shared with the rest of the project:
 
 - poses are camera-to-world 4x4 in the OpenCV camera frame (x right, y down, z forward); the world
   frame is z up, metres;
@@ -31,11 +32,11 @@ from typing import Callable
 
 import cv2
 import numpy as np
-import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InputError
-from pipeline.synth_scene import Scene, build_scene, raycaster, scene_mesh, surface_colour
+from pipeline.synth_raycast import make_caster
+from pipeline.synth_scene import Scene, build_scene, scene_mesh, surface_colour, write_ply
 
 VERSION = 1
 DEPTH_SCALE = 5000
@@ -63,8 +64,13 @@ class SynthOptions:
     fps: float = 30.0
 
     def __post_init__(self):
-        if (self.frames < 1 or self.width < 8 or self.height < 8 or self.seed < 0
-                or not self.fps > 0):
+        if (
+            self.frames < 1
+            or self.width < 8
+            or self.height < 8
+            or self.seed < 0
+            or not self.fps > 0
+        ):
             raise ValueError(f"invalid synth options: {self}")
 
 
@@ -83,8 +89,15 @@ class SynthResult:
 def intrinsics_for(width: int, height: int) -> dict:
     """Pinhole intrinsics (pixel centres at integer coordinates) and the depth scale."""
     f = width * 525.0 / 640.0
-    return {"fx": f, "fy": f, "cx": (width - 1) / 2.0, "cy": (height - 1) / 2.0,
-            "width": int(width), "height": int(height), "depth_scale": DEPTH_SCALE}
+    return {
+        "fx": f,
+        "fy": f,
+        "cx": (width - 1) / 2.0,
+        "cy": (height - 1) / 2.0,
+        "width": int(width),
+        "height": int(height),
+        "depth_scale": DEPTH_SCALE,
+    }
 
 
 def timestamps(frames: int, fps: float) -> list[str]:
@@ -112,7 +125,8 @@ def _path_params(rng: np.random.Generator) -> dict:
     """Seeded amplitudes and phases of the periodic path (positions in metres, angles in
     radians)."""
     return {
-        "dir": float(rng.choice([-1.0, 1.0])), "phase": rng.uniform(0, 2 * np.pi),
+        "dir": float(rng.choice([-1.0, 1.0])),
+        "phase": rng.uniform(0, 2 * np.pi),
         "radius": np.array([rng.uniform(0.55, 0.8), rng.uniform(0.35, 0.5)]),
         "height": rng.uniform(1.3, 1.5),
         "drift": _waves(rng, [2, 3], (0.03, 0.08)),  # slow wandering of the loop
@@ -121,9 +135,11 @@ def _path_params(rng: np.random.Generator) -> dict:
         "lead": rng.uniform(1.3, 1.9),  # how far (radians) the target runs ahead of the camera
         "lead_wave": _waves(rng, [2], (0.05, 0.15), dims=1),
         "target_r": np.array([rng.uniform(1.6, 2.0), rng.uniform(1.3, 1.6)]),
-        "target_z": rng.uniform(0.6, 0.9), "target_wave": _waves(rng, [3], (0.1, 0.2), dims=1),
-        "jitter": _waves(rng, rng.choice(np.arange(4, 12), 3, replace=False),
-                         tuple(np.radians([0.3, 0.7]))),
+        "target_z": rng.uniform(0.6, 0.9),
+        "target_wave": _waves(rng, [3], (0.1, 0.2), dims=1),
+        "jitter": _waves(
+            rng, rng.choice(np.arange(4, 12), 3, replace=False), tuple(np.radians([0.3, 0.7]))
+        ),
     }
 
 
@@ -132,8 +148,14 @@ def _path_eval(p: dict, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     at times t (N,) seconds. The camera loops once per PATH_PERIOD around the room's middle; the
     target loops on a wider ellipse near the furniture, ahead of the camera."""
     theta = p["dir"] * 2 * np.pi / PATH_PERIOD * t + p["phase"]
-    pos = np.stack([p["radius"][0] * np.cos(theta), p["radius"][1] * np.sin(theta),
-                    np.full_like(t, p["height"])], 1)
+    pos = np.stack(
+        [
+            p["radius"][0] * np.cos(theta),
+            p["radius"][1] * np.sin(theta),
+            np.full_like(t, p["height"]),
+        ],
+        1,
+    )
     pos += _eval_waves(p["drift"], t) + _eval_waves(p["shake"], t)
     ang = theta + p["dir"] * (p["lead"] + _eval_waves(p["lead_wave"], t)[:, 0])
     target_z = p["target_z"] + _eval_waves(p["target_wave"], t)[:, 0]
@@ -157,16 +179,17 @@ def _look_at(pos: np.ndarray, target: np.ndarray, jitter: np.ndarray) -> np.ndar
     return poses
 
 
-def camera_poses(seed: int, times: np.ndarray, rc: o3d.t.geometry.RaycastingScene) -> np.ndarray:
+def camera_poses(seed: int, times: np.ndarray, caster) -> np.ndarray:
     """Camera-to-world poses (N, 4, 4) at ``times`` (N,) seconds. The path is periodic; parameters
     are redrawn (deterministically) until the whole loop keeps ``MIN_CLEARANCE`` from every surface
-    and, sampled at 30 Hz, moves less than ``MAX_STEP`` metres and ``MAX_TURN`` degrees per step."""
+    and, sampled at 30 Hz, moves less than ``MAX_STEP`` metres and ``MAX_TURN`` degrees per step.
+    ``caster`` is a :mod:`pipeline.synth_raycast` caster of the scene."""
     rng = np.random.default_rng([seed, 1])
     loop = np.arange(int(PATH_PERIOD * 30) + 1) / 30.0
     for _ in range(50):
         params = _path_params(rng)
         poses = _look_at(*_path_eval(params, loop))
-        clearance = rc.compute_distance(o3d.core.Tensor(poses[:, :3, 3].astype(np.float32))).numpy()
+        clearance = caster.distance(poses[:, :3, 3])
         step, turn = path_steps(poses)
         if clearance.min() >= MIN_CLEARANCE and step.max() <= MAX_STEP and turn.max() <= MAX_TURN:
             return _look_at(*_path_eval(params, np.asarray(times, dtype=np.float64)))
@@ -203,26 +226,25 @@ def parse_pose_line(line: str) -> np.ndarray:
 def pixel_rays(intr: dict) -> np.ndarray:
     """Camera-frame ray directions (H, W, 3) with z = 1: pixel (u, v) -> ((u-cx)/fx, (v-cy)/fy,
     1)."""
-    u, v = np.meshgrid(np.arange(intr["width"], dtype=np.float64),
-                       np.arange(intr["height"], dtype=np.float64))
-    return np.stack([(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"],
-                     np.ones_like(u)], axis=2)
+    u, v = np.meshgrid(
+        np.arange(intr["width"], dtype=np.float64), np.arange(intr["height"], dtype=np.float64)
+    )
+    return np.stack(
+        [(u - intr["cx"]) / intr["fx"], (v - intr["cy"]) / intr["fy"], np.ones_like(u)], axis=2
+    )
 
 
-def render(scene: Scene, rc: o3d.t.geometry.RaycastingScene, pose: np.ndarray, rays: np.ndarray):
-    """Ray cast one view. ``rays`` (H, W, 3) from :func:`pixel_rays`, ``pose`` camera-to-world 4x4.
+def render(scene: Scene, caster, pose: np.ndarray, rays: np.ndarray):
+    """Ray cast one view with a :mod:`pipeline.synth_raycast` caster. ``rays`` (H, W, 3) from
+    :func:`pixel_rays`, ``pose`` camera-to-world 4x4.
 
     Returns ``depth`` (H, W) float64 z-depth in metres (0 where nothing is hit), ``rgb`` (H, W, 3)
     float64 in [0, 1], and ``cos_inc`` (H, W): |cos| of the angle between ray and surface normal."""
     h, w, _ = rays.shape
-    # R @ ray (einsum: no BLAS threads)
-    dirs = np.einsum("nc,kc->nk", rays.reshape(-1, 3), pose[:3, :3])
-    cast = np.concatenate([np.broadcast_to(pose[:3, 3], dirs.shape), dirs],
-                          axis=1).astype(np.float32)
-    hit = rc.cast_rays(o3d.core.Tensor(cast))
-    t_hit = hit["t_hit"].numpy().astype(np.float64)
-    gid = hit["geometry_ids"].numpy()
-    normals = hit["primitive_normals"].numpy().astype(np.float64)
+    dirs = np.einsum(
+        "nc,kc->nk", rays.reshape(-1, 3), pose[:3, :3]
+    )  # R @ ray (einsum: no BLAS threads)
+    t_hit, gid, normals = caster.cast(np.broadcast_to(pose[:3, 3], dirs.shape), dirs)
     ok = np.isfinite(t_hit)
     pts = pose[:3, 3] + t_hit[:, None] * dirs
     rgb = np.zeros((len(dirs), 3))
@@ -243,8 +265,13 @@ def _edge_mask(depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Pixels at depth discontinuities (a 4-neighbour differs by > 3 cm + 1 % of the depth),
     dilated by a seeded random amount."""
     pad = np.pad(depth, 1, mode="edge")
-    diff = np.max([np.abs(pad[1:-1, 1:-1] - pad[y:y + depth.shape[0], x:x + depth.shape[1]])
-                   for y, x in ((0, 1), (2, 1), (1, 0), (1, 2))], axis=0)
+    diff = np.max(
+        [
+            np.abs(pad[1:-1, 1:-1] - pad[y : y + depth.shape[0], x : x + depth.shape[1]])
+            for y, x in ((0, 1), (2, 1), (1, 0), (1, 2))
+        ],
+        axis=0,
+    )
     edge = diff > 0.03 + 0.01 * depth
     r = max(1, round(depth.shape[1] / 320))
     kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
@@ -303,33 +330,40 @@ def _write_lists(root: Path, stamps: list[str], pose_lines: list[str]) -> None:
         lines = [f"# {title}", "# file: 'spslam-pipeline synth'", "# timestamp filename"]
         lines += [f"{s} {kind}/{s}.png" for s in stamps]
         (root / f"{kind}.txt").write_text("\n".join(lines) + "\n")
-    head = ["# ground truth trajectory",
-            "# file: 'spslam-pipeline synth' (camera-to-world, OpenCV camera frame)",
-            "# timestamp tx ty tz qx qy qz qw"]
+    head = [
+        "# ground truth trajectory",
+        "# file: 'spslam-pipeline synth' (camera-to-world, OpenCV camera frame)",
+        "# timestamp tx ty tz qx qy qz qw",
+    ]
     (root / "groundtruth.txt").write_text("\n".join(head + pose_lines) + "\n")
 
 
-def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene) -> None:
+def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene, caster: str) -> None:
     (root / "intrinsics.json").write_text(json.dumps(intr, indent=2) + "\n")
-    meta = {"generator": "pipeline.synth", "version": VERSION, "seed": opts.seed,
-            "options": asdict(opts), "depth_scale": DEPTH_SCALE,
-            "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
-            "objects": [o.name for o in scene.objects]}
+    meta = {
+        "generator": "pipeline.synth",
+        "version": VERSION,
+        "seed": opts.seed,
+        "options": asdict(opts),
+        "depth_scale": DEPTH_SCALE,
+        "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
+        "objects": [o.name for o in scene.objects],
+        "raycaster": caster,
+    }
     (root / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
-    if not o3d.io.write_triangle_mesh(str(root / "mesh.ply"), scene_mesh(scene), write_ascii=False,
-                                      write_vertex_normals=True, write_vertex_colors=True):
-        raise OSError(f"could not write {root / 'mesh.ply'}")
+    write_ply(root / "mesh.ply", *scene_mesh(scene))
 
 
-def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamps,
-                  progress) -> None:
+def _write_frames(
+    root: Path, opts: SynthOptions, scene: Scene, caster, poses, stamps, progress
+) -> None:
     rays = pixel_rays(intrinsics_for(opts.width, opts.height))
     times = np.arange(opts.frames) / opts.fps
     gains = exposure_gains(opts.seed, times)
     (root / "rgb").mkdir()
     (root / "depth").mkdir()
     for i, (stamp, pose) in enumerate(zip(stamps, poses, strict=True)):
-        depth, rgb, cos_inc = render(scene, rc, pose, rays)
+        depth, rgb, cos_inc = render(scene, caster, pose, rays)
         if opts.noise:
             rng = np.random.default_rng([opts.seed, 3, i])
             depth, rgb = noisy_depth(depth, cos_inc, rng), noisy_rgb(rgb, gains[i], rng)
@@ -340,13 +374,21 @@ def _write_frames(root: Path, opts: SynthOptions, scene: Scene, rc, poses, stamp
             progress(i + 1, opts.frames)
 
 
-def generate(out: Path, opts: SynthOptions = SynthOptions(),
-             progress: Callable[[int, int], object] | None = None) -> SynthResult:
+def generate(
+    out: Path,
+    opts: SynthOptions = SynthOptions(),
+    progress: Callable[[int, int], object] | None = None,
+    raycaster: str = "auto",
+    device: str = "cpu",
+) -> SynthResult:
     """Write a synthetic sequence to the folder ``out`` (new, or empty) and return where it lies.
 
     The folder is built next to ``out`` under ``<name>.partial`` and renamed into place at the end,
     so a crash never leaves a half-written sequence at ``out``. ``progress(done, total)`` is called
-    after each frame. The same options give byte-identical files."""
+    after each frame. The same options and ray caster give byte-identical files; ``raycaster``
+    (open3d, torch or auto) and ``device`` choose the caster
+    (:func:`pipeline.synth_raycast.make_caster`);
+    the two casters' images agree to float rounding (a depth unit at a few silhouette pixels)."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "output folder exists and is not empty")
@@ -356,14 +398,14 @@ def generate(out: Path, opts: SynthOptions = SynthOptions(),
     tmp.mkdir(parents=True)
     try:
         scene = build_scene(opts.seed)
-        rc = raycaster(scene)
+        rc = make_caster(scene, raycaster, device)
         stamps = timestamps(opts.frames, opts.fps)
         gt = camera_poses(opts.seed, np.arange(opts.frames) / opts.fps, rc)
         lines = [pose_line(s, p) for s, p in zip(stamps, gt, strict=True)]
         poses = [parse_pose_line(line) for line in lines]  # render exactly what the file says
         intr = intrinsics_for(opts.width, opts.height)
         _write_lists(tmp, stamps, lines)
-        _write_meta(tmp, opts, intr, scene)
+        _write_meta(tmp, opts, intr, scene, rc.name)
         _write_frames(tmp, opts, scene, rc, poses, stamps, progress)
         if out.exists():
             out.rmdir()

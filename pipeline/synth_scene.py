@@ -14,10 +14,10 @@ the vertex colours of the ground-truth mesh agree.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy.ndimage import map_coordinates
 
 ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT = 2.5, 2.0, 2.7
@@ -116,20 +116,81 @@ def _box(lo, hi, skip_bottom: bool = True):
     return _merge(_box_faces(lo, hi, skip_bottom=skip_bottom))
 
 
-def _o3d_arrays(mesh: o3d.geometry.TriangleMesh, shift) -> tuple[np.ndarray, np.ndarray]:
-    verts = np.asarray(mesh.vertices, dtype=np.float64) + np.asarray(shift, dtype=np.float64)
-    return verts, np.asarray(mesh.triangles, dtype=np.int32)
+def _ring_bands(first: int, rings: int, per_ring: int) -> list[np.ndarray]:
+    """Two triangles per quad between consecutive vertex rings (``rings`` rings of ``per_ring``
+    vertices from index ``first``), in open3d's order and orientation."""
+    j = np.arange(per_ring)
+    j1 = (j + 1) % per_ring
+    bands = []
+    for i in range(rings - 1):
+        b1 = first + per_ring * i
+        b2 = b1 + per_ring
+        bands.append(np.stack([np.stack([b2 + j, b1 + j1, b1 + j], 1),
+                               np.stack([b2 + j, b2 + j1, b1 + j1], 1)], 1).reshape(-1, 3))
+    return bands
+
+
+def _caps(per_ring: int, last_ring: int) -> np.ndarray:
+    """Fans from the top pole (vertex 0) to the first ring and from the bottom pole (vertex 1)
+    to the ring starting at ``last_ring``, interleaved as open3d builds them."""
+    j = np.arange(per_ring)
+    j1 = (j + 1) % per_ring
+    caps = [np.stack([np.zeros_like(j), 2 + j, 2 + j1], 1),
+            np.stack([np.ones_like(j), last_ring + j1, last_ring + j], 1)]
+    return np.stack(caps, 1).reshape(-1, 3)
+
+
+def cylinder_mesh(
+    radius: float, height: float, resolution: int, split: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Closed cylinder about the z axis, centred at the origin: the same vertices (bit for bit)
+    and triangles as open3d's ``TriangleMesh.create_cylinder``, without open3d."""
+    step, z_step = 2.0 * math.pi / resolution, height / split
+    verts = [(0.0, 0.0, height * 0.5), (0.0, 0.0, -height * 0.5)]
+    for i in range(split + 1):
+        z = height * 0.5 - z_step * i
+        verts += [
+            (math.cos(step * j) * radius, math.sin(step * j) * radius, z) for j in range(resolution)
+        ]
+    tris = np.concatenate(
+        [_caps(resolution, 2 + resolution * split)] + _ring_bands(2, split + 1, resolution)
+    )
+    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
+
+
+def sphere_mesh(radius: float, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """UV sphere centred at the origin: the same vertices (bit for bit) and triangles as
+    open3d's ``TriangleMesh.create_sphere``, without open3d."""
+    step = math.pi / resolution
+    verts = [(0.0, 0.0, radius), (0.0, 0.0, -radius)]
+    for i in range(1, resolution):
+        a = step * i
+        verts += [
+            (
+                math.sin(a) * math.cos(step * j) * radius,
+                math.sin(a) * math.sin(step * j) * radius,
+                math.cos(a) * radius,
+            )
+            for j in range(2 * resolution)
+        ]
+    per_ring = 2 * resolution
+    tris = np.concatenate(
+        [_caps(per_ring, 2 + per_ring * (resolution - 2))]
+        + _ring_bands(2, resolution - 1, per_ring)
+    )
+    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
 
 
 def _cylinder(base_xy, z0: float, radius: float, height: float):
     """Upright closed cylinder standing at height ``z0`` on the point ``base_xy``."""
     split = max(1, int(round(height / 0.1)))
-    mesh = o3d.geometry.TriangleMesh.create_cylinder(radius, height, resolution=48, split=split)
-    return _o3d_arrays(mesh, (base_xy[0], base_xy[1], z0 + height / 2))
+    verts, tris = cylinder_mesh(radius, height, 48, split)
+    return verts + np.array([base_xy[0], base_xy[1], z0 + height / 2]), tris
 
 
 def _sphere(centre, radius: float):
-    return _o3d_arrays(o3d.geometry.TriangleMesh.create_sphere(radius, resolution=24), centre)
+    verts, tris = sphere_mesh(radius, 24)
+    return verts + np.asarray(centre, dtype=np.float64), tris
 
 
 # ---------------------------------------------------------------- textures
@@ -140,8 +201,11 @@ def _unit_dirs(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     (as a 2D checker or stripes) on every axis-aligned plane."""
     while True:
         a, b = (x / np.linalg.norm(x) for x in rng.normal(size=(2, 3)))
-        if (np.all(np.abs(a) < 0.85) and np.all(np.abs(b) < 0.85)
-                and np.all(np.abs(np.cross(a, b)) > 0.25)):
+        if (
+            np.all(np.abs(a) < 0.85)
+            and np.all(np.abs(b) < 0.85)
+            and np.all(np.abs(np.cross(a, b)) > 0.25)
+        ):
             return a, b
 
 
@@ -152,16 +216,25 @@ def _colour(rng: np.random.Generator, sat=(0.3, 0.75), val=(0.45, 0.9)) -> np.nd
     return v - v * s * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
 
 
-def _texture(rng: np.random.Generator, kind: str | None = None, base=None, accent=None,
-             period=None) -> Texture:
+def _texture(
+    rng: np.random.Generator, kind: str | None = None, base=None, accent=None, period=None
+) -> Texture:
     """A random texture; any argument given fixes that aspect."""
     kind = kind or ("checker", "stripes", "noise")[rng.integers(3)]
     base = _colour(rng) if base is None else np.asarray(base, dtype=np.float64)
     accent = _colour(rng) if accent is None else np.asarray(accent, dtype=np.float64)
     a, b = _unit_dirs(rng)
     period = float(rng.uniform(0.12, 0.45)) if period is None else float(period)
-    return Texture(kind, base, accent, a, b, period, float(rng.uniform(2.0, 4.5)),
-                   rng.uniform(0.0, NOISE_GRID, size=3))
+    return Texture(
+        kind,
+        base,
+        accent,
+        a,
+        b,
+        period,
+        float(rng.uniform(2.0, 4.5)),
+        rng.uniform(0.0, NOISE_GRID, size=3),
+    )
 
 
 def fbm(grid: np.ndarray, pts: np.ndarray, freq: float, offset: np.ndarray) -> np.ndarray:
@@ -231,8 +304,9 @@ def _room(rng: np.random.Generator) -> list[SceneObject]:
             tex = _texture(rng, "noise", _colour(rng, (0.05, 0.2), (0.75, 0.9)), None, 0.5)
         else:
             kind = ("checker", "stripes")[rng.integers(2)]
-            tex = _texture(rng, kind, _colour(rng, (0.15, 0.45), (0.6, 0.9)), None,
-                           rng.uniform(0.25, 0.5))
+            tex = _texture(
+                rng, kind, _colour(rng, (0.15, 0.45), (0.6, 0.9)), None, rng.uniform(0.25, 0.5)
+            )
         out.append(SceneObject(name, v, t, tex))
     return out
 
@@ -245,14 +319,19 @@ def _sofa(rng, wall):
     length = rng.uniform(1.8, 2.2)
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
     h = length / 2
-    parts = [_box(*_wall_box(wall, a - h, a + h, 0.0, 0.85, 0.0, 0.42)),
-             _box(*_wall_box(wall, a - h, a + h, 0.0, 0.22, 0.42, 0.85)),
-             _box(*_wall_box(wall, a - h, a - h + 0.18, 0.22, 0.85, 0.42, 0.62)),
-             _box(*_wall_box(wall, a + h - 0.18, a + h, 0.22, 0.85, 0.42, 0.62))]
+    parts = [
+        _box(*_wall_box(wall, a - h, a + h, 0.0, 0.85, 0.0, 0.42)),
+        _box(*_wall_box(wall, a - h, a + h, 0.0, 0.22, 0.42, 0.85)),
+        _box(*_wall_box(wall, a - h, a - h + 0.18, 0.22, 0.85, 0.42, 0.62)),
+        _box(*_wall_box(wall, a + h - 0.18, a + h, 0.22, 0.85, 0.42, 0.62)),
+    ]
     cushion = _sphere((*_wall_point(wall, a + 0.3 * h, 0.4), 0.58), 0.14)
     painting = _box(*_wall_box(wall, a - 0.5, a + 0.5, -WALL_GAP, 0.0, 1.3, 1.95))
-    return [_obj(rng, "sofa", _merge(parts)), _obj(rng, "cushion", cushion),
-            _obj(rng, "painting", painting, kind="checker")]
+    return [
+        _obj(rng, "sofa", _merge(parts)),
+        _obj(rng, "cushion", cushion),
+        _obj(rng, "painting", painting, kind="checker"),
+    ]
 
 
 def _shelf(rng, wall):
@@ -260,11 +339,14 @@ def _shelf(rng, wall):
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - width / 2)
     a0, a1 = a - width / 2, a + width / 2
     levels = np.linspace(0.0, height - 0.03, 5)
-    parts = [_box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
-             _box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
-             _box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height))]
-    parts += [_box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03))
-              for z in levels]
+    parts = [
+        _box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
+        _box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
+        _box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height)),
+    ]
+    parts += [
+        _box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels
+    ]
     out = [_obj(rng, "shelf", _merge(parts))]
     for level, z in enumerate(levels[:-1]):
         x = a0 + 0.05 + rng.uniform(0.0, 0.1)
@@ -286,28 +368,38 @@ def _table(rng, wall):
             parts.append(_box(*_wall_box(wall, la, la + 0.05, ld, ld + 0.05, 0.0, 0.72)))
     vase_xy = _wall_point(wall, a + rng.uniform(-0.3, 0.3) * length, 0.3)
     ball_xy = _wall_point(wall, a - 0.3 * length, 0.45)
-    return [_obj(rng, "table", _merge(parts)),
-            _obj(rng, "vase", _cylinder(vase_xy, 0.76, 0.07, 0.25)),
-            _obj(rng, "table_ball", _sphere((*ball_xy, 0.76 + 0.1), 0.1))]
+    return [
+        _obj(rng, "table", _merge(parts)),
+        _obj(rng, "vase", _cylinder(vase_xy, 0.76, 0.07, 0.25)),
+        _obj(rng, "table_ball", _sphere((*ball_xy, 0.76 + 0.1), 0.1)),
+    ]
 
 
 def _cabinet(rng, wall):
     length, height = rng.uniform(0.9, 1.2), rng.uniform(0.8, 1.0)
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
     body = _box(*_wall_box(wall, a - length / 2, a + length / 2, 0.0, 0.45, 0.0, height))
-    painting = _box(*_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4,
-                               height + 1.0))
+    painting = _box(
+        *_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4, height + 1.0)
+    )
     lamp_xy = _wall_point(wall, a + 0.25 * length, 0.2)
-    return [_obj(rng, "cabinet", body), _obj(rng, "painting", painting, kind="stripes"),
-            _obj(rng, "jar", _cylinder(lamp_xy, height, 0.09, 0.3)),
-            _obj(rng, "globe", _sphere((*_wall_point(wall, a - 0.25 * length, 0.2),
-                                        height + 0.12), 0.12))]
+    return [
+        _obj(rng, "cabinet", body),
+        _obj(rng, "painting", painting, kind="stripes"),
+        _obj(rng, "jar", _cylinder(lamp_xy, height, 0.09, 0.3)),
+        _obj(
+            rng, "globe", _sphere((*_wall_point(wall, a - 0.25 * length, 0.2), height + 0.12), 0.12)
+        ),
+    ]
 
 
 def _corner_items(rng) -> list[SceneObject]:
     """A floor lamp, a plant, a bin and stacked boxes in the four corners, in a seeded order."""
-    corners = [np.array([sx * (ROOM_HALF_X - 0.35), sy * (ROOM_HALF_Y - 0.35), 0.0])
-               for sx in (-1, 1) for sy in (-1, 1)]
+    corners = [
+        np.array([sx * (ROOM_HALF_X - 0.35), sy * (ROOM_HALF_Y - 0.35), 0.0])
+        for sx in (-1, 1)
+        for sy in (-1, 1)
+    ]
     c = [corners[i] for i in rng.permutation(4)]
     return [
         _obj(rng, "lamp_base", _cylinder(c[0], 0.0, 0.18, 0.04)),
@@ -316,10 +408,16 @@ def _corner_items(rng) -> list[SceneObject]:
         _obj(rng, "pot", _cylinder(c[1], 0.0, 0.16, 0.4)),
         _obj(rng, "plant", _sphere(c[1] + np.array([0.0, 0.0, 0.7]), 0.3), kind="noise"),
         _obj(rng, "bin", _cylinder(c[2], 0.0, 0.15, 0.38), kind="stripes"),
-        _obj(rng, "crate", _box(c[3] + np.array([-0.25, -0.2, 0.0]),
-                                c[3] + np.array([0.25, 0.2, 0.45]))),
-        _obj(rng, "crate", _box(c[3] + np.array([-0.18, -0.15, 0.45]),
-                                c[3] + np.array([0.18, 0.15, 0.75]))),
+        _obj(
+            rng,
+            "crate",
+            _box(c[3] + np.array([-0.25, -0.2, 0.0]), c[3] + np.array([0.25, 0.2, 0.45])),
+        ),
+        _obj(
+            rng,
+            "crate",
+            _box(c[3] + np.array([-0.18, -0.15, 0.45]), c[3] + np.array([0.18, 0.15, 0.75])),
+        ),
     ]
 
 
@@ -331,10 +429,14 @@ def _centre_items(rng) -> list[SceneObject]:
     for x in (lo[0] + 0.03, hi[0] - 0.07):
         for y in (lo[1] + 0.03, hi[1] - 0.07):
             parts.append(_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
-    ball_xy = (rng.choice([-1, 1]) * rng.uniform(0.9, 1.2),
-               rng.choice([-1, 1]) * rng.uniform(0.55, 0.7))
-    return [_obj(rng, "coffee_table", _merge(parts)),
-            _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15)]
+    ball_xy = (
+        rng.choice([-1, 1]) * rng.uniform(0.9, 1.2),
+        rng.choice([-1, 1]) * rng.uniform(0.55, 0.7),
+    )
+    return [
+        _obj(rng, "coffee_table", _merge(parts)),
+        _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15),
+    ]
 
 
 def build_scene(seed: int) -> Scene:
@@ -349,30 +451,49 @@ def build_scene(seed: int) -> Scene:
     return Scene(tuple(objects), grid)
 
 
-def raycaster(scene: Scene) -> o3d.t.geometry.RaycastingScene:
-    """An open3d ray-casting scene whose geometry id k is ``scene.objects[k]``."""
-    rc = o3d.t.geometry.RaycastingScene()
-    for k, obj in enumerate(scene.objects):
-        gid = rc.add_triangles(o3d.core.Tensor(obj.vertices.astype(np.float32)),
-                               o3d.core.Tensor(obj.triangles.astype(np.uint32)))
-        assert gid == k, "geometry ids must follow the object order"
-    return rc
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit vertex normals (V, 3): the sum of the (area-weighted) normals of the triangles at each
+    vertex, accumulated in triangle order, as open3d's ``compute_vertex_normals`` does."""
+    v0, v1, v2 = (vertices[triangles[:, k]] for k in range(3))
+    face = np.cross(v1 - v0, v2 - v0)
+    acc = np.zeros_like(vertices)
+    np.add.at(acc, triangles.reshape(-1), np.repeat(face, 3, axis=0))
+    norm = np.sqrt((acc * acc).sum(axis=1, keepdims=True))
+    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
 
 
-def scene_mesh(scene: Scene) -> o3d.geometry.TriangleMesh:
-    """The whole scene as one mesh in world coordinates, with vertex normals and vertex colours
-    computed by :func:`surface_colour` (the same function the renderer uses)."""
-    meshes, colours = [], []
-    for k, obj in enumerate(scene.objects):
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(obj.vertices),
-                                      o3d.utility.Vector3iVector(obj.triangles))
-        m.compute_vertex_normals()
-        colours.append(surface_colour(scene, k, obj.vertices, np.asarray(m.vertex_normals)))
-        meshes.append(m)
-    verts, tris = _merge([(np.asarray(m.vertices), np.asarray(m.triangles)) for m in meshes])
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
-                                     o3d.utility.Vector3iVector(tris))
-    normals = np.concatenate([np.asarray(m.vertex_normals) for m in meshes])
-    mesh.vertex_normals = o3d.utility.Vector3dVector(normals)
-    mesh.vertex_colors = o3d.utility.Vector3dVector(np.concatenate(colours))
-    return mesh
+def scene_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The whole scene as one mesh in world coordinates: vertices (V, 3), triangles (T, 3) int32,
+    unit vertex normals (V, 3) and vertex colours (V, 3) in [0, 1] computed by
+    :func:`surface_colour` (the same function the renderer uses)."""
+    normals = [vertex_normals(o.vertices, o.triangles) for o in scene.objects]
+    colours = [
+        surface_colour(scene, k, o.vertices, n)
+        for k, (o, n) in enumerate(zip(scene.objects, normals, strict=True))
+    ]
+    verts, tris = _merge([(o.vertices, o.triangles) for o in scene.objects])
+    return verts, tris, np.concatenate(normals), np.concatenate(colours)
+
+
+def write_ply(
+    path, vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray, colours: np.ndarray
+) -> None:
+    """Binary little-endian PLY: double x y z nx ny nz, uchar red green blue (colours in [0, 1]
+    rounded), int vertex_indices. Readable by open3d, trimesh and meshlab."""
+    vert = np.empty(len(vertices), dtype=[("p", "<f8", 3), ("n", "<f8", 3), ("c", "u1", 3)])
+    vert["p"], vert["n"] = vertices, normals
+    vert["c"] = np.round(np.clip(colours, 0.0, 1.0) * 255.0).astype(np.uint8)
+    face = np.empty(len(triangles), dtype=[("k", "u1"), ("i", "<i4", 3)])
+    face["k"], face["i"] = 3, triangles
+    head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}"]
+    head += [f"property double {a}" for a in ("x", "y", "z", "nx", "ny", "nz")]
+    head += [f"property uchar {c}" for c in ("red", "green", "blue")]
+    head += [
+        f"element face {len(triangles)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
+    with open(path, "wb") as f:
+        f.write(("\n".join(head) + "\n").encode("ascii"))
+        f.write(vert.tobytes())
+        f.write(face.tobytes())

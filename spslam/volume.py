@@ -238,6 +238,23 @@ class SparseVolume(nn.Module):
         out = feat.new_zeros(points.shape[0], self.embed_dim)
         return out.index_put((idx,), feat), valid
 
+    def query_dense(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`query` without a host sync (no compaction of the valid points): feat (N, D),
+        zeros where invalid, and valid (N,). Invalid points take no gradient (their weights are
+        zero and their fractions replaced by 0, so a non-finite point cannot spread NaN)."""
+        base, frac, finite = point_voxels(points, self.voxel_size)
+        vox = self._voxel_index()
+        if len(vox) == 0 or points.shape[0] == 0:
+            valid = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+            zeros = self.embeddings.new_zeros(points.shape[0], self.embed_dim)
+            return zeros + 0 * frac.sum(), valid
+        pos = vox.find(base)
+        valid = (pos >= 0) & finite
+        rows = vox.rows.index_select(0, pos.clamp_min(0))  # (N, 8)
+        frac = torch.where(finite[:, None], frac, torch.zeros_like(frac))
+        w = torch.where(valid[:, None], trilinear_weights(frac), 0.0)
+        return weighted_gather(self.embeddings, rows, w), valid
+
     def query_valid(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`query` computed for the valid points only (most ray samples lie in free space,
         outside the allocated band, and need neither the gather nor its backward pass).
@@ -250,8 +267,13 @@ class SparseVolume(nn.Module):
             pos = vox.find_points(points, self.voxel_size)
             valid = pos >= 0
             idx = torch.nonzero(valid).squeeze(1)
-            feat = native.trilerp(self.embeddings, points.index_select(0, idx), vox.rows,
-                                  pos.index_select(0, idx), self.voxel_size)
+            feat = native.trilerp(
+                self.embeddings,
+                points.index_select(0, idx),
+                vox.rows,
+                pos.index_select(0, idx),
+                self.voxel_size,
+            )
             return feat, idx, valid
         base, frac, finite = point_voxels(points, self.voxel_size)
         if len(vox) == 0 or points.shape[0] == 0:
@@ -284,8 +306,9 @@ class SparseVolume(nn.Module):
         elif self._pending:
             new = unpack_keys(torch.cat(self._pending))
             self._pending = []
-            cand = torch.unique(pack_coords((new[:, None, :] - CORNER_OFFSETS.to(new.device))
-                                            .reshape(-1, 3)))
+            cand = torch.unique(
+                pack_coords((new[:, None, :] - CORNER_OFFSETS.to(new.device)).reshape(-1, 3))
+            )
             self._vox.add(*complete_voxels(self.lookup, cand))
         return self._vox
 
@@ -322,13 +345,20 @@ class SparseVolume(nn.Module):
     @property
     def nbytes(self) -> int:
         """Bytes held by the stored tensors (including the lookup index)."""
-        ts = (self.keys, self.weights, self.embeddings, self.prior, self._sorted_keys,
-              self._sorted_rows)
+        ts = (
+            self.keys,
+            self.weights,
+            self.embeddings,
+            self.prior,
+            self._sorted_keys,
+            self._sorted_rows,
+        )
         return sum(t.numel() * t.element_size() for t in ts)
 
     # ----------------------------------------------------------------- state
-    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
-                              unexpected_keys, error_msgs):
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
         """Load tensors of any size (the volume's shape is data, not architecture)."""
         names = ("keys", "weights", "embeddings")
         for name in names:
@@ -340,22 +370,27 @@ class SparseVolume(nn.Module):
         emb = state_dict[prefix + "embeddings"]
         wts = state_dict[prefix + "weights"]
         if emb.shape != (keys.numel(), self.embed_dim) or wts.shape != keys.shape:
-            error_msgs.append(f"{prefix}: inconsistent volume shapes {tuple(keys.shape)}, "
-                              f"{tuple(emb.shape)}, {tuple(wts.shape)}")
+            error_msgs.append(
+                f"{prefix}: inconsistent volume shapes {tuple(keys.shape)}, "
+                f"{tuple(emb.shape)}, {tuple(wts.shape)}"
+            )
             return
         self.keys = keys.clone()
         self.weights = wts.to(self.weights).clone()
-        self.embeddings = nn.Parameter(emb.to(self.embeddings).clone(),
-                                       requires_grad=self.embeddings.requires_grad)
+        self.embeddings = nn.Parameter(
+            emb.to(self.embeddings).clone(), requires_grad=self.embeddings.requires_grad
+        )
         prior = state_dict.get(prefix + "prior")  # absent in models saved before it existed
         if prior is not None and prior.shape != emb.shape:
-            error_msgs.append(f"{prefix}: prior {tuple(prior.shape)} does not match the "
-                              f"embeddings {tuple(emb.shape)}")
+            error_msgs.append(
+                f"{prefix}: prior {tuple(prior.shape)} does not match the "
+                f"embeddings {tuple(emb.shape)}"
+            )
             return
         self.prior = (emb if prior is None else prior).to(self.embeddings).detach().clone()
         self.banded = self.weights > 0  # encoded corners had their band allocated then
         self._reindex()
         self._vox, self._pending = None, []
         for key in state_dict:
-            if key.startswith(prefix) and key[len(prefix):] not in names + ("prior",):
+            if key.startswith(prefix) and key[len(prefix) :] not in names + ("prior",):
                 unexpected_keys.append(key)

@@ -9,7 +9,8 @@ and returns plain data):
   ground-truth mesh is culled with the ground-truth poses eval has (``--gt-traj`` matched to the
   scan's frames by timestamp, else the scan's). Run metrics come from the manifest and
   ``frames.csv``; rendering metrics from the slam model on held-out frames (three of them also
-  as pictures). Outputs go to ``WS/eval/`` through ``ws.run_stage``.
+  as pictures); ``health`` is the slam stage's scan verdict (no ground truth needed), at the top
+  of the report too. Outputs go to ``WS/eval/`` through ``ws.run_stage``.
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 
@@ -40,7 +41,7 @@ from pipeline.provenance import provenance, write_provenance
 from pipeline.report_pictures import mesh_error_views
 from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
 from pipeline.trajectory import read_tum, write_tum
-from pipeline.workspace import ARTIFACTS, Workspace, replace_dir
+from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_json
 from spslam.config import Config, EvalConfig, to_dict
 from spslam.hashing import sha256_file
 from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
@@ -139,7 +140,7 @@ def _culled(gt: trimesh.Trimesh, cameras: dict | None, o: EvalConfig, gt_mesh: P
 
 
 def _recon(mesh: Path, gt_mesh: Path, o: EvalConfig, alignment, cameras, seed: int,
-           why: str = NO_CAMERAS, up_poses=None) -> tuple[dict, dict]:
+           why: str = NO_CAMERAS, up_poses=None) -> tuple[dict, dict | None]:
     pred, gt = read_mesh(mesh), read_mesh(gt_mesh)
     steps = {"pred_transform": "none"}
     if alignment is not None:
@@ -207,6 +208,9 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
         )
         if pictures is not None:
             pictures["mesh_views"] = views
+        if views is None:
+            out["warnings"].append("the report's mesh pictures were skipped: open3d, their ray "
+                                   "caster, is not installed")
         if options.cull_gt and cameras is None:
             out["warnings"].append(culling_warning(no_cameras_why))
     return out
@@ -448,14 +452,11 @@ def run(
     mesh = _done_artifact(ws, "mesh", "mesh")
     scan = _upstream(ws, "ingest", "scan")
     user, gt_mesh_from = _ground_truth_files(scan[0], mesh is not None, gt_traj, gt_mesh, log)
-    inputs = {
-        "trajectory": est[1],
-        "model": model[1],
-        "stats": stats[1],
-        "scan": scan[1],
-        "mesh": mesh[1] if mesh else None,
-        **{k: sha256_file(p) for k, p in user.items()},
-    }
+    # the verdict is the slam stage's result: new verdict rules with the same frames.csv rerun eval
+    health = ws.read_manifest()["stages"]["slam"].get("result", {}).get("health")
+    inputs = {"trajectory": est[1], "model": model[1], "stats": stats[1], "scan": scan[1],
+              "mesh": mesh[1] if mesh else None, "health": sha256_json(health),
+              **{k: sha256_file(p) for k, p in user.items()}}
     full = to_dict(cfg)
     scfg = {k: full[k] for k in EVAL_SECTIONS}
 
@@ -490,6 +491,7 @@ def run(
             metrics["inputs"]["gt_traj"] = str(ws.artifact("eval", "gt_trajectory"))
         field = load_field(model[0], cfg)
         metrics["run"], rows = _run_section(ws, stats[0], field, cfg)
+        metrics["health"] = health
         metrics["rendering"] = _rendering(held, est[0], field, cfg, reader.info, pictures)
         report.write_outputs(tmp, metrics, rows, pictures)
         write_provenance(tmp / names["provenance"], provenance("eval", scfg, inputs, key))

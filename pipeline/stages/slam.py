@@ -1,6 +1,10 @@
 """Stage ``slam``: ``WS/ingest/scan.mcap`` -> trajectory, scene model, pixel database, per-frame
 stats and an MCAP of the estimated poses.
 
+``frames.csv`` has one row per frame: costs, the health measures and their ``flags``
+(';'-separated reasons, :mod:`spslam.health`); the summary's ``health`` is the scan verdict (ok /
+suspect / failed, the reason, the flagged frame ids), logged at the end of the stage.
+
 Every ``slam.checkpoint.every`` frames the whole SLAM state is saved atomically under
 ``WS/checkpoints/slam/<key>/``; a rerun after a crash resumes from the newest complete checkpoint
 (a damaged one is skipped with a warning). Checkpoints are keyed by the stage key, so a changed
@@ -21,10 +25,12 @@ import torch
 
 from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import InputError, StageError
+from pipeline.frames import write_trajectory_mcap
 from pipeline.loaders import setup_torch
-from pipeline.mcap_io import ScanReader, ScanWriter
+from pipeline.mcap_io import ScanReader
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
+from pipeline.run_metrics import model_size
 from pipeline.trajectory import write_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
@@ -33,7 +39,7 @@ from spslam.hashing import sha256_file
 from spslam.slam import SpSlam
 
 SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
-                 "tracking", "pixeldb", "mapping", "slam")
+                 "tracking", "pixeldb", "mapping", "slam", "health")
 
 
 @dataclass(frozen=True)
@@ -119,7 +125,7 @@ def _no_depth(reader: ScanReader, slam: SpSlam, index: int, log: Callable) -> No
                          "half must have")
 
 
-def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
+def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list, gt: dict) -> dict:
     names = ARTIFACTS["slam"]
     poses = slam.poses_matrix().cpu().numpy().astype(np.float64)
     write_tum(tmp / names["trajectory"], timestamps, poses)
@@ -131,9 +137,7 @@ def _write_outputs(tmp: Path, slam: SpSlam, timestamps: list) -> dict:
         w.writeheader()
         for r, t in zip(rows, timestamps, strict=True):
             w.writerow({**r, "timestamp": f"{t:.6f}"})
-    with ScanWriter(tmp / names["poses_mcap"]) as mc:
-        for i, (t, T) in enumerate(zip(timestamps, poses, strict=True)):
-            mc.write_pose("/slam/pose", i, t, T, child="camera_est")
+    write_trajectory_mcap(tmp / names["poses_mcap"], "slam", timestamps, poses, gt)
     return _summary(slam)
 
 
@@ -145,7 +149,7 @@ def _summary(slam: SpSlam) -> dict:
         "frames": len(st),
         "frames_no_depth": len(slam.skipped),
         "voxels": slam.field.volume.num_voxels,
-        "model_mb": round(slam.field.nbytes / 1e6, 3),
+        **model_size(slam.field),
         "pixeldb_mb": round(slam.pixeldb.nbytes / 1e6, 3),
         "track_ms_per_iter": round(float(np.mean(track)), 2) if track else None,
         "map_ms_per_iter": round(float(np.mean(mapping)), 2) if mapping else None,
@@ -153,6 +157,7 @@ def _summary(slam: SpSlam) -> dict:
         "steady_fps": _steady_fps([s.frame_ms for s in st]),
         "profile_ms_per_frame": {k: v["ms_per_frame"]
                                  for k, v in slam.timers.summary(len(st)).items()},
+        "health": slam.verdict().as_dict(),
     }
 
 
@@ -170,6 +175,12 @@ def _per_hundred(ms: list[float]) -> list[float]:
     return [round(float(np.mean(ms[i:i + 100])), 1) for i in range(0, len(ms), 100)]
 
 
+def _ids_text(ids: list[int], most: int = 20) -> str:
+    """'3, 4, 9' (the first ``most`` ids, then '... (N in all)')."""
+    text = ", ".join(str(i) for i in ids[:most])
+    return text + (f", ... ({len(ids)} in all)" if len(ids) > most else "")
+
+
 def run(ws: Workspace, cfg: Config, force: bool = False,
         log: Callable[[str], None] = print) -> SlamResult:
     """Run the SLAM pass on the workspace's ingested scan."""
@@ -180,14 +191,16 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
 
     def body(tmp: Path, key: str) -> dict:
         setup_torch(cfg)
+        if torch.device(cfg.device).type == "cuda":
+            torch.cuda.reset_peak_memory_stats(torch.device(cfg.device))
         reader = ScanReader(scan)
         ckpt_dir = ws.checkpoint_dir("slam", key)
         t0 = time.perf_counter()
         slam, timestamps = _run_loop(reader, cfg, ckpt_dir, log)
         wall = time.perf_counter() - t0
-        summary = _write_outputs(tmp, slam, timestamps)
+        summary = _write_outputs(tmp, slam, timestamps, reader.gt_poses())
         summary["loop_s"] = round(wall, 2)
-        if slam.device.type == "cuda":  # peak of this process's allocations on the device, MiB
+        if slam.device.type == "cuda":  # peak of this stage's allocations on the device, MiB
             summary["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(slam.device) / 2**20,
                                            1)
         write_provenance(tmp / ARTIFACTS["slam"]["provenance"],
@@ -199,7 +212,12 @@ def run(ws: Workspace, cfg: Config, force: bool = False,
     if not outcome.skipped:
         log(f"slam: {summary.get('frames')} frames ({summary.get('frames_no_depth')} without "
             f"depth, skipped), {summary.get('voxels')} voxels, "
-            f"model {summary.get('model_mb')} MB, "
+            f"model {summary.get('model_mb')} MB (parameters, float32), "
             f"tracking {summary.get('track_ms_per_iter')} ms/it, "
             f"mapping {summary.get('map_ms_per_iter')} ms/it")
+    health = summary.get("health")
+    if health:
+        log(f"slam: verdict {health['verdict']}: {health['reason']}"
+            + (f"; frames {_ids_text(health['flagged_frames'])}" if health["flagged_frames"]
+               else ""))
     return SlamResult(outcome.out_dir, summary.get("frames", 0), outcome.skipped, summary)
