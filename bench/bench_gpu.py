@@ -102,7 +102,7 @@ class SyncCounter:
                         if "/spslam/" in f.filename or "/pipeline/" in f.filename]
                 where = (f"{Path(ours[-1].filename).parent.name}/{Path(ours[-1].filename).name}:"
                          f"{ours[-1].lineno}") if ours else f"{filename}:{lineno}"
-            except Exception:  # noqa: BLE001
+            except Exception:
                 where = f"{filename}:{lineno}"
             self.by_line[where] += 1
             return None
@@ -189,7 +189,8 @@ def _markdown(res: dict) -> str:
              "| | this run | CPU reference |", "|---|---|---|"]
     ref = res.get("cpu_reference") or {}
     for label, key in (("SLAM fps", "average_fps"), ("steady fps", "steady_fps"),
-                       ("tracking ms/it", "track_ms_per_iter"), ("mapping ms/it", "map_ms_per_iter"),
+                       ("tracking ms/it", "track_ms_per_iter"),
+                       ("mapping ms/it", "map_ms_per_iter"),
                        ("refine s", "refine_s"), ("refine ms/it", "refine_ms_per_iter"),
                        ("peak GPU MiB, slam", "slam_peak_gpu_mb"),
                        ("peak GPU MiB, refine", "refine_peak_gpu_mb"),
@@ -216,7 +217,7 @@ def _markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> int:
+def _arguments() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--frames", type=int, default=300)
@@ -236,7 +237,11 @@ def main() -> int:
                     help="run as on a machine without this package (repeatable; the GPU machine "
                          "lacks open3d, pymeshlab and dask): its imports fail")
     ap.add_argument("--no-sync-check", action="store_true", help="do not count CUDA syncs")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> int:
+    args = _arguments()
     if args.without:
         sys.meta_path.insert(0, _BlockImports(args.without))
 
@@ -244,7 +249,6 @@ def main() -> int:
 
     from pipeline.recipes import load_recipe
     from pipeline.runner import run_chain
-    from pipeline.synth import SynthOptions, generate
     from pipeline.workspace import Workspace
 
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -257,15 +261,7 @@ def main() -> int:
     # a CPU run is the reference of a GPU run (or the script's check), never a GPU result
     base = args.out / (f"gpu-{stamp}-{_slug(name)}" if args.device.startswith("cuda")
                        else f"cpu-reference-for-gpu-{stamp}-{_slug(platform.node())}")
-    sets = [f"device={args.device}", *args.sets]
-    res = {"benchmark": "gpu", "date": stamp, "time": time.strftime("%H:%M:%S %Z"),
-           "host": platform.node(), "device": args.device, "device_name": name,
-           "torch": torch.__version__, "python": platform.python_version(),
-           "recipe": args.recipe, "overrides": sets, "step": "start", "result": {}}
-    if args.cpu_reference:
-        ref = json.loads(args.cpu_reference.read_text())
-        res["cpu_reference"] = {**ref.get("result", {}), "device_name": ref.get("device_name"),
-                                "date": ref.get("date")}
+    res = _record(args, torch, name, stamp)
 
     def save() -> None:
         (base.with_name(base.name + ".json")).write_text(json.dumps(res, indent=2) + "\n")
@@ -277,25 +273,13 @@ def main() -> int:
     try:
         res["step"] = "scene"
         t0 = time.perf_counter()
-        if args.scene:
-            scene = args.scene
-            meta = json.loads((scene / "synth.json").read_text())
-            opts = meta["options"]
-            res["scene"] = {**{k: opts[k] for k in ("frames", "width", "height", "seed", "noise")},
-                            "path": str(scene), "raycaster": meta.get("raycaster", "open3d")}
-        else:
-            opts = SynthOptions(frames=args.frames, width=args.width, height=args.height,
-                                seed=args.seed, noise=args.noise)
-            scene = args.work / "scene"
-            generate(scene, opts, raycaster="torch", device=args.device)
-            res["scene"] = {"frames": opts.frames, "width": opts.width, "height": opts.height,
-                            "seed": opts.seed, "noise": opts.noise, "raycaster": "torch"}
+        scene, res["scene"] = _scene(args)
         res["scene"]["generate_s"] = round(time.perf_counter() - t0, 1)
         print(f"bench_gpu: scene ready in {res['scene']['generate_s']} s", flush=True)
         save()
 
         res["step"] = "chain"
-        cfg = load_recipe(args.recipe, sets)
+        cfg = load_recipe(args.recipe, res["overrides"])
         ws = Workspace(args.work / "ws")
         t0 = time.perf_counter()
         with sync.counting(torch) if sync else contextlib.nullcontext():
@@ -309,12 +293,8 @@ def main() -> int:
         res["comparison"] = _compare(res["result"], res.get("cpu_reference"))
         res["step"] = "done"
     except BaseException as e:  # keep what was measured; say where it stopped
-        res["error"] = f"{type(e).__name__}: {e}"
-        res["traceback"] = traceback.format_exc()
-        if sync:
-            res["sync"] = sync.summary(0, 0)
+        _failed(res, e, sync)
         save()
-        print(res["traceback"], file=sys.stderr)
         print(f"bench_gpu: failed at step {res['step']}; partial results in {base}.json",
               file=sys.stderr)
         return 1
@@ -324,6 +304,47 @@ def main() -> int:
     print(_markdown(res))
     print(f"written to {base}.json / .md")
     return 0
+
+
+def _failed(res: dict, error: BaseException, sync: SyncCounter | None) -> None:
+    """Record the error (and the syncs counted so far) in the results; print the traceback."""
+    res["error"] = f"{type(error).__name__}: {error}"
+    res["traceback"] = traceback.format_exc()
+    if sync:
+        res["sync"] = sync.summary(0, 0)
+    print(res["traceback"], file=sys.stderr)
+
+
+def _record(args, torch, name: str, stamp: str) -> dict:
+    """The results record before the run: what runs where, and the CPU reference's numbers."""
+    res = {"benchmark": "gpu", "date": stamp, "time": time.strftime("%H:%M:%S %Z"),
+           "host": platform.node(), "device": args.device, "device_name": name,
+           "torch": torch.__version__, "python": platform.python_version(),
+           "recipe": args.recipe, "overrides": [f"device={args.device}", *args.sets],
+           "step": "start", "result": {}}
+    if args.cpu_reference:
+        ref = json.loads(args.cpu_reference.read_text())
+        res["cpu_reference"] = {**ref.get("result", {}), "device_name": ref.get("device_name"),
+                                "date": ref.get("date")}
+    return res
+
+
+def _scene(args) -> tuple[Path, dict]:
+    """The scene folder (``--scene``, or generated with the torch ray caster on the device into
+    the work folder) and its description."""
+    from pipeline.synth import SynthOptions, generate
+
+    if args.scene:
+        meta = json.loads((args.scene / "synth.json").read_text())
+        opts = meta["options"]
+        return args.scene, {**{k: opts[k] for k in ("frames", "width", "height", "seed", "noise")},
+                            "path": str(args.scene), "raycaster": meta.get("raycaster", "open3d")}
+    o = SynthOptions(frames=args.frames, width=args.width, height=args.height, seed=args.seed,
+                     noise=args.noise)
+    scene = args.work / "scene"
+    generate(scene, o, raycaster="torch", device=args.device)
+    return scene, {"frames": o.frames, "width": o.width, "height": o.height, "seed": o.seed,
+                   "noise": o.noise, "raycaster": "torch"}
 
 
 def _results(ws, cfg, chain_s: float) -> dict:

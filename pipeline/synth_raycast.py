@@ -1,4 +1,4 @@
-"""Ray casting of the generated room (:mod:`pipeline.synth_scene`) with two interchangeable backends.
+"""Ray casting of the generated room (:mod:`pipeline.synth_scene`): two interchangeable backends.
 
 - :class:`Open3dCaster`: open3d's Embree scene on the CPU (fast there; the default when open3d is
   installed).
@@ -23,6 +23,8 @@ from torch import Tensor
 from pipeline.synth_scene import Scene
 
 _EPS = 1e-12
+Hits = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""What a caster's ``cast`` returns: t (N,), object ids (N,), unit normals (N, 3)."""
 
 
 def coarse_mesh(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -63,8 +65,10 @@ def _tiled_rectangle(tri: np.ndarray, n: np.ndarray, area: float) -> np.ndarray 
         lo_a, hi_a, lo_b, hi_b = pa.min(), pa.max(), pb.min(), pb.max()
         if abs((hi_a - lo_a) * (hi_b - lo_b) - area) <= 1e-9 * max(area, 1e-12):
             base = pts[0] - (pts[0] @ a) * a - (pts[0] @ b) * b
-            c = [base + x * a + y * b for x, y in ((lo_a, lo_b), (hi_a, lo_b), (hi_a, hi_b), (lo_a, hi_b))]
-            return np.array([[c[0], c[1], c[2]], [c[0], c[2], c[3]]])  # (a x b) = n: same orientation
+            corners = ((lo_a, lo_b), (hi_a, lo_b), (hi_a, hi_b), (lo_a, hi_b))
+            c = [base + x * a + y * b for x, y in corners]
+            # (a x b) = n: the same orientation as the originals
+            return np.array([[c[0], c[1], c[2]], [c[0], c[2], c[3]]])
     return None
 
 
@@ -83,12 +87,14 @@ class Open3dCaster:
                                          o3d.core.Tensor(obj.triangles.astype(np.uint32)))
             assert gid == k, "geometry ids must follow the object order"
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Rays (N, 3) + (N, 3) -> t (N,) float64 (inf = miss), object ids (N,) int64, normals (N, 3)."""
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> Hits:
+        """Rays (N, 3) + (N, 3) -> t (N,) float64 (inf = miss), object ids (N,) int64, normals
+        (N, 3)."""
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         hit = self._rc.cast_rays(self._o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy().astype(np.float64)
-        return t, hit["geometry_ids"].numpy().astype(np.int64), hit["primitive_normals"].numpy().astype(np.float64)
+        return (hit["t_hit"].numpy().astype(np.float64),
+                hit["geometry_ids"].numpy().astype(np.int64),
+                hit["primitive_normals"].numpy().astype(np.float64))
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (N,) of the points (N, 3) to the nearest surface."""
@@ -134,7 +140,7 @@ class TorchCaster:
             self._levels[-1] = (lo.reshape(-1, 3), hi.reshape(-1, 3))
             self._levels.append((lo.amin(1), hi.amax(1)))
 
-    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cast(self, origins: np.ndarray, dirs: np.ndarray) -> Hits:
         """Rays (N, 3) + (N, 3) -> t (N,) float64 (inf = miss), object ids (N,) int64 (-1 = miss),
         unit geometric normals (N, 3)."""
         o = torch.as_tensor(np.array(origins, np.float64), device=self.device)
@@ -144,12 +150,14 @@ class TorchCaster:
         big = torch.iinfo(torch.int64).max
         rows_per = max(1, self.budget // (self.CLUSTER * self.CLUSTER * 4))
         for s in range(0, len(o), rows_per):
-            ray, node = self._leaves(o, d, torch.arange(s, min(s + rows_per, len(o)), device=self.device))
+            rays = torch.arange(s, min(s + rows_per, len(o)), device=self.device)
+            ray, node = self._leaves(o, d, rays)
             pairs_per = max(1, self.budget // self.CLUSTER)
             for p in range(0, len(ray), pairs_per):
                 r, c = ray[p:p + pairs_per], node[p:p + pairs_per]
                 tri = c[:, None] * self.CLUSTER + torch.arange(self.CLUSTER, device=self.device)
-                t, k = _ray_triangles(o[r], d[r], self._v0[tri], self._e1[tri], self._e2[tri]).min(dim=1)
+                t_all = _ray_triangles(o[r], d[r], self._v0[tri], self._e1[tri], self._e2[tri])
+                t, k = t_all.min(dim=1)
                 tri = tri.gather(1, k[:, None]).squeeze(1)
                 # nearest per ray; among equal distances the lowest triangle index (deterministic)
                 old_t = best_t.clone()
@@ -167,7 +175,8 @@ class TorchCaster:
         return best_t.cpu().numpy(), gid.cpu().numpy(), normal.cpu().numpy()
 
     def _leaves(self, o: Tensor, d: Tensor, rays: Tensor) -> tuple[Tensor, Tensor]:
-        """(ray, leaf cluster) pairs, both (P,), of the rays ``rays`` (R,) whose boxes they enter."""
+        """(ray, leaf cluster) pairs, both (P,), of the rays ``rays`` (R,) and the boxes they
+        enter."""
         lo, hi = self._levels[-1]
         ray, node = torch.nonzero(_box_hit(o[rays], d[rays], lo, hi)).unbind(1)
         ray = rays[ray]
@@ -186,7 +195,8 @@ class TorchCaster:
         tri_per = max(1, self.budget // max(1, len(p)))
         for s in range(0, len(self._v0), tri_per):
             a = self._v0[s:s + tri_per]
-            dist = _point_triangle_distance(p, a, a + self._e1[s:s + tri_per], a + self._e2[s:s + tri_per])
+            b, c = a + self._e1[s:s + tri_per], a + self._e2[s:s + tri_per]
+            dist = _point_triangle_distance(p, a, b, c)
             best = torch.minimum(best, dist.amin(dim=1))
         return best.cpu().numpy()
 
@@ -256,10 +266,12 @@ def _point_triangle_distance(p, a, b, c):
     closest = torch.where(((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))[..., None],
                           b + (c - b) * t_bc[..., None], closest)
     t_ac = (d2 / safe(d2 - d6)).clamp(0, 1)
-    closest = torch.where(((vb <= 0) & (d2 >= 0) & (d6 <= 0))[..., None], a + ac * t_ac[..., None], closest)
+    closest = torch.where(((vb <= 0) & (d2 >= 0) & (d6 <= 0))[..., None], a + ac * t_ac[..., None],
+                          closest)
     closest = torch.where(((d6 >= 0) & (d5 <= d6))[..., None], c.expand_as(closest), closest)
     t_ab = (d1 / safe(d1 - d3)).clamp(0, 1)
-    closest = torch.where(((vc <= 0) & (d1 >= 0) & (d3 <= 0))[..., None], a + ab * t_ab[..., None], closest)
+    closest = torch.where(((vc <= 0) & (d1 >= 0) & (d3 <= 0))[..., None], a + ab * t_ab[..., None],
+                          closest)
     closest = torch.where(((d3 >= 0) & (d4 <= d3))[..., None], b.expand_as(closest), closest)
     closest = torch.where(((d1 <= 0) & (d2 <= 0))[..., None], a.expand_as(closest), closest)
     return (p - closest).norm(dim=-1)

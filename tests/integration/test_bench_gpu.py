@@ -80,7 +80,7 @@ def test_sync_counter_attributes_warnings_to_loop_sections(monkeypatch):
     original = tracking.grouped_backward
 
     def fake(n, groups, loss_fn, params, timers=None, prefix="map", backward=True):
-        warnings.warn("called a synchronizing CUDA operation", UserWarning)
+        warnings.warn("called a synchronizing CUDA operation", UserWarning, stacklevel=1)
         return torch.zeros(())
 
     monkeypatch.setattr(tracking, "grouped_backward", fake)
@@ -91,9 +91,9 @@ def test_sync_counter_attributes_warnings_to_loop_sections(monkeypatch):
         tracking.grouped_backward(1, 1, None, [], Timers(), "track")
         mapping.grouped_backward(1, 1, None, [], Timers(), "map")
         with Timers().section("map_optimiser"):
-            warnings.warn("called a synchronizing CUDA operation", UserWarning)
-        warnings.warn("called a synchronizing CUDA operation", UserWarning)
-        warnings.warn("something else", UserWarning)  # not counted
+            warnings.warn("called a synchronizing CUDA operation", UserWarning, stacklevel=1)
+        warnings.warn("called a synchronizing CUDA operation", UserWarning, stacklevel=1)
+        warnings.warn("something else", UserWarning, stacklevel=1)  # not counted
     assert tracking.grouped_backward is fake and original is not fake  # restored afterwards
     s = counter.summary(track_iters=2, map_iters=1)
     assert s["by_section"] == {"track_forward_backward": 2, "map_forward_backward": 1,
