@@ -188,56 +188,36 @@ def _markdown(res: dict) -> str:
              f"{res['torch']}; mesh cleaner {r.get('mesh_cleaner')}.", "",
              "| | this run | CPU reference |", "|---|---|---|"]
     ref = res.get("cpu_reference") or {}
-    for label, key in (
-        ("SLAM fps", "average_fps"),
-        ("steady fps", "steady_fps"),
-        ("tracking ms/it", "track_ms_per_iter"),
-        ("mapping ms/it", "map_ms_per_iter"),
-        ("refine s", "refine_s"),
-        ("refine ms/it", "refine_ms_per_iter"),
-        ("peak GPU MiB, slam", "slam_peak_gpu_mb"),
-        ("peak GPU MiB, refine", "refine_peak_gpu_mb"),
-        ("ATE cm", "ate_rmse_cm"),
-        ("slam ATE cm", "slam_ate_rmse_cm"),
-        ("F1 %", "f1"),
-        ("chain s", "chain_s"),
-    ):
+    for label, key in (("SLAM fps", "average_fps"), ("steady fps", "steady_fps"),
+                       ("tracking ms/it", "track_ms_per_iter"),
+                       ("mapping ms/it", "map_ms_per_iter"),
+                       ("refine s", "refine_s"), ("refine ms/it", "refine_ms_per_iter"),
+                       ("peak GPU MiB, slam", "slam_peak_gpu_mb"),
+                       ("peak GPU MiB, refine", "refine_peak_gpu_mb"),
+                       ("ATE cm", "ate_rmse_cm"), ("slam ATE cm", "slam_ate_rmse_cm"),
+                       ("F1 %", "f1"), ("chain s", "chain_s")):
         lines.append(f"| {label} | {r.get(key, '')} | {ref.get(key, '')} |")
-    lines += [
-        "",
-        "Stage wall times (s): "
-        + ", ".join(f"{k} {v}" for k, v in (r.get("stage_wall_s") or {}).items()),
-    ]
+    lines += ["", "Stage wall times (s): " + ", ".join(f"{k} {v}" for k, v in
+                                                      (r.get("stage_wall_s") or {}).items())]
     cmp = res.get("comparison")
     if cmp:
-        lines += [
-            "",
-            "Against the CPU reference: "
-            + "; ".join(
-                f"{k} {v['this']} vs {v['cpu']} (diff {v['diff']}, tolerance {v['tolerance']}: "
-                f"{'within' if v['within'] else 'NOT within'})"
-                for k, v in cmp.items()
-                if isinstance(v, dict)
-            ),
-        ]
+        lines += ["", "Against the CPU reference: " + "; ".join(
+            f"{k} {v['this']} vs {v['cpu']} (diff {v['diff']}, tolerance {v['tolerance']}: "
+            f"{'within' if v['within'] else 'NOT within'})" for k, v in cmp.items()
+            if isinstance(v, dict))]
     sync = res.get("sync")
     if sync:
-        lines += [
-            "",
-            f"Host-device synchronisations per tracking iteration "
-            f"{sync['per_tracking_iteration']}, per mapping iteration "
-            f"{sync['per_mapping_iteration']}; by section: {sync['by_section']}",
-            "",
-            "Where (top lines):",
-            "",
-        ]
+        lines += ["", f"Host-device synchronisations per tracking iteration "
+                      f"{sync['per_tracking_iteration']}, per mapping iteration "
+                      f"{sync['per_mapping_iteration']}; by section: {sync['by_section']}",
+                  "", "Where (top lines):", ""]
         lines += [f"- {k}: {v}" for k, v in sync["top_lines"].items()]
     if res.get("error"):
         lines += ["", f"**Failed** at step {res.get('step')}: {res['error']}"]
     return "\n".join(lines) + "\n"
 
 
-def main() -> int:
+def _arguments() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--frames", type=int, default=300)
@@ -248,24 +228,20 @@ def main() -> int:
     ap.add_argument("--scene", type=Path, help="use this generated scene instead of making one")
     ap.add_argument("--recipe", default="synthetic")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="config override")
-    ap.add_argument(
-        "--cpu-reference",
-        type=Path,
-        help="a results JSON of this script with --device cpu on the same scene",
-    )
+    ap.add_argument("--cpu-reference", type=Path,
+                    help="a results JSON of this script with --device cpu on the same scene")
     ap.add_argument("--out", type=Path, default=HERE / "results")
     ap.add_argument("--work", type=Path, default=HERE / "work" / "gpu")
     ap.add_argument("--keep", action="store_true", help="keep the workspace and the scene")
-    ap.add_argument(
-        "--without",
-        action="append",
-        default=[],
-        metavar="PACKAGE",
-        help="run as on a machine without this package (repeatable; the GPU machine "
-        "lacks open3d, pymeshlab and dask): its imports fail",
-    )
+    ap.add_argument("--without", action="append", default=[], metavar="PACKAGE",
+                    help="run as on a machine without this package (repeatable; the GPU machine "
+                         "lacks open3d, pymeshlab and dask): its imports fail")
     ap.add_argument("--no-sync-check", action="store_true", help="do not count CUDA syncs")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> int:
+    args = _arguments()
     if args.without:
         sys.meta_path.insert(0, _BlockImports(args.without))
 
@@ -273,46 +249,19 @@ def main() -> int:
 
     from pipeline.recipes import load_recipe
     from pipeline.runner import run_chain
-    from pipeline.synth import SynthOptions, generate
     from pipeline.workspace import Workspace
 
     if args.device.startswith("cuda") and not torch.cuda.is_available():
-        print(
-            f"bench_gpu: --device {args.device} but torch {torch.__version__} sees no CUDA GPU",
-            file=sys.stderr,
-        )
+        print(f"bench_gpu: --device {args.device} but torch {torch.__version__} sees no CUDA GPU",
+              file=sys.stderr)
         return 2
     stamp = time.strftime("%Y-%m-%d")
     name = _device_name(torch, args.device)
     args.out.mkdir(parents=True, exist_ok=True)
     # a CPU run is the reference of a GPU run (or the script's check), never a GPU result
-    base = args.out / (
-        f"gpu-{stamp}-{_slug(name)}"
-        if args.device.startswith("cuda")
-        else f"cpu-reference-for-gpu-{stamp}-{_slug(platform.node())}"
-    )
-    sets = [f"device={args.device}", *args.sets]
-    res = {
-        "benchmark": "gpu",
-        "date": stamp,
-        "time": time.strftime("%H:%M:%S %Z"),
-        "host": platform.node(),
-        "device": args.device,
-        "device_name": name,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "recipe": args.recipe,
-        "overrides": sets,
-        "step": "start",
-        "result": {},
-    }
-    if args.cpu_reference:
-        ref = json.loads(args.cpu_reference.read_text())
-        res["cpu_reference"] = {
-            **ref.get("result", {}),
-            "device_name": ref.get("device_name"),
-            "date": ref.get("date"),
-        }
+    base = args.out / (f"gpu-{stamp}-{_slug(name)}" if args.device.startswith("cuda")
+                       else f"cpu-reference-for-gpu-{stamp}-{_slug(platform.node())}")
+    res = _record(args, torch, name, stamp)
 
     def save() -> None:
         (base.with_name(base.name + ".json")).write_text(json.dumps(res, indent=2) + "\n")
@@ -324,39 +273,13 @@ def main() -> int:
     try:
         res["step"] = "scene"
         t0 = time.perf_counter()
-        if args.scene:
-            scene = args.scene
-            meta = json.loads((scene / "synth.json").read_text())
-            opts = meta["options"]
-            res["scene"] = {
-                **{k: opts[k] for k in ("frames", "width", "height", "seed", "noise")},
-                "path": str(scene),
-                "raycaster": meta.get("raycaster", "open3d"),
-            }
-        else:
-            opts = SynthOptions(
-                frames=args.frames,
-                width=args.width,
-                height=args.height,
-                seed=args.seed,
-                noise=args.noise,
-            )
-            scene = args.work / "scene"
-            generate(scene, opts, raycaster="torch", device=args.device)
-            res["scene"] = {
-                "frames": opts.frames,
-                "width": opts.width,
-                "height": opts.height,
-                "seed": opts.seed,
-                "noise": opts.noise,
-                "raycaster": "torch",
-            }
+        scene, res["scene"] = _scene(args)
         res["scene"]["generate_s"] = round(time.perf_counter() - t0, 1)
         print(f"bench_gpu: scene ready in {res['scene']['generate_s']} s", flush=True)
         save()
 
         res["step"] = "chain"
-        cfg = load_recipe(args.recipe, sets)
+        cfg = load_recipe(args.recipe, res["overrides"])
         ws = Workspace(args.work / "ws")
         t0 = time.perf_counter()
         with sync.counting(torch) if sync else contextlib.nullcontext():
@@ -370,16 +293,10 @@ def main() -> int:
         res["comparison"] = _compare(res["result"], res.get("cpu_reference"))
         res["step"] = "done"
     except BaseException as e:  # keep what was measured; say where it stopped
-        res["error"] = f"{type(e).__name__}: {e}"
-        res["traceback"] = traceback.format_exc()
-        if sync:
-            res["sync"] = sync.summary(0, 0)
+        _failed(res, e, sync)
         save()
-        print(res["traceback"], file=sys.stderr)
-        print(
-            f"bench_gpu: failed at step {res['step']}; partial results in {base}.json",
-            file=sys.stderr,
-        )
+        print(f"bench_gpu: failed at step {res['step']}; partial results in {base}.json",
+              file=sys.stderr)
         return 1
     save()
     if not args.keep:
@@ -387,6 +304,47 @@ def main() -> int:
     print(_markdown(res))
     print(f"written to {base}.json / .md")
     return 0
+
+
+def _failed(res: dict, error: BaseException, sync: SyncCounter | None) -> None:
+    """Record the error (and the syncs counted so far) in the results; print the traceback."""
+    res["error"] = f"{type(error).__name__}: {error}"
+    res["traceback"] = traceback.format_exc()
+    if sync:
+        res["sync"] = sync.summary(0, 0)
+    print(res["traceback"], file=sys.stderr)
+
+
+def _record(args, torch, name: str, stamp: str) -> dict:
+    """The results record before the run: what runs where, and the CPU reference's numbers."""
+    res = {"benchmark": "gpu", "date": stamp, "time": time.strftime("%H:%M:%S %Z"),
+           "host": platform.node(), "device": args.device, "device_name": name,
+           "torch": torch.__version__, "python": platform.python_version(),
+           "recipe": args.recipe, "overrides": [f"device={args.device}", *args.sets],
+           "step": "start", "result": {}}
+    if args.cpu_reference:
+        ref = json.loads(args.cpu_reference.read_text())
+        res["cpu_reference"] = {**ref.get("result", {}), "device_name": ref.get("device_name"),
+                                "date": ref.get("date")}
+    return res
+
+
+def _scene(args) -> tuple[Path, dict]:
+    """The scene folder (``--scene``, or generated with the torch ray caster on the device into
+    the work folder) and its description."""
+    from pipeline.synth import SynthOptions, generate
+
+    if args.scene:
+        meta = json.loads((args.scene / "synth.json").read_text())
+        opts = meta["options"]
+        return args.scene, {**{k: opts[k] for k in ("frames", "width", "height", "seed", "noise")},
+                            "path": str(args.scene), "raycaster": meta.get("raycaster", "open3d")}
+    o = SynthOptions(frames=args.frames, width=args.width, height=args.height, seed=args.seed,
+                     noise=args.noise)
+    scene = args.work / "scene"
+    generate(scene, o, raycaster="torch", device=args.device)
+    return scene, {"frames": o.frames, "width": o.width, "height": o.height, "seed": o.seed,
+                   "noise": o.noise, "raycaster": "torch"}
 
 
 def _results(ws, cfg, chain_s: float) -> dict:
@@ -400,33 +358,18 @@ def _results(ws, cfg, chain_s: float) -> dict:
     slam = (ws.record("slam") or {}).get("result", {})
     refine = (ws.record("refine") or {}).get("result", {})
     rec = m.get("reconstruction") or {}
-    out = {
-        "frames": run.get("frames"),
-        "chain_s": round(chain_s, 1),
-        "ate_rmse_cm": round(100 * m["ate"]["rmse"], 3) if m.get("ate") else None,
-        "f1": None if rec.get("f1_pct") is None else round(rec["f1_pct"], 2),
-        "accuracy_cm": rec.get("accuracy_cm"),
-        "completion_cm": rec.get("completion_cm"),
-        **{
-            k: run.get(k)
-            for k in (
-                "average_fps",
-                "tracking_fps",
-                "track_ms_per_iter",
-                "map_ms_per_iter",
-                "peak_rss_mb",
-                "model_mb",
-            )
-        },
-        "steady_fps": slam.get("steady_fps"),
-        "slam_peak_gpu_mb": slam.get("peak_gpu_mb"),
-        "refine_s": refine.get("loop_s"),
-        "refine_ms_per_iter": refine.get("ms_per_iter"),
-        "refine_peak_gpu_mb": refine.get("peak_gpu_mb"),
-        "stage_wall_s": {k: v["wall_s"] for k, v in run.get("stages", {}).items()},
-        "profile_ms_per_frame": slam.get("profile_ms_per_frame"),
-        "mesh_cleaner": mesh_cleaner(),
-    }
+    out = {"frames": run.get("frames"), "chain_s": round(chain_s, 1),
+           "ate_rmse_cm": round(100 * m["ate"]["rmse"], 3) if m.get("ate") else None,
+           "f1": None if rec.get("f1_pct") is None else round(rec["f1_pct"], 2),
+           "accuracy_cm": rec.get("accuracy_cm"), "completion_cm": rec.get("completion_cm"),
+           **{k: run.get(k) for k in ("average_fps", "tracking_fps", "track_ms_per_iter",
+                                      "map_ms_per_iter", "peak_rss_mb", "model_mb")},
+           "steady_fps": slam.get("steady_fps"), "slam_peak_gpu_mb": slam.get("peak_gpu_mb"),
+           "refine_s": refine.get("loop_s"), "refine_ms_per_iter": refine.get("ms_per_iter"),
+           "refine_peak_gpu_mb": refine.get("peak_gpu_mb"),
+           "stage_wall_s": {k: v["wall_s"] for k, v in run.get("stages", {}).items()},
+           "profile_ms_per_frame": slam.get("profile_ms_per_frame"),
+           "mesh_cleaner": mesh_cleaner()}
     gt = ws.artifact("eval", "gt_trajectory")
     if gt.is_file():
         t, P = read_tum(ws.artifact("slam", "trajectory"))
