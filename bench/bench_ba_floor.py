@@ -28,8 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from benchlib import bench_main, ingested
 
-from pipeline.loaders import setup_torch
-from pipeline.mcap_io import ScanReader
+from pipeline.io.loaders import setup_torch
+from pipeline.io.mcap_io import ScanReader
 from spslam.geometry import matrix_to_pose7
 from spslam.slam import SpSlam
 from spslam.traj_metrics import ate

@@ -332,7 +332,7 @@ def _record(args, torch, name: str, stamp: str) -> dict:
 def _scene(args) -> tuple[Path, dict]:
     """The scene folder (``--scene``, or generated with the torch ray caster on the device into
     the work folder) and its description."""
-    from pipeline.synth import SynthOptions, generate
+    from pipeline.synth.synth import SynthOptions, generate
 
     if args.scene:
         meta = json.loads((args.scene / "synth.json").read_text())
@@ -349,7 +349,7 @@ def _scene(args) -> tuple[Path, dict]:
 
 def _results(ws, cfg, chain_s: float) -> dict:
     """The headline numbers, read back from the files a user gets (metrics.json, the manifest)."""
-    from pipeline.trajectory import read_tum
+    from pipeline.io.trajectory import read_tum
     from spslam.meshing import mesh_cleaner
     from spslam.traj_metrics import ate
 

@@ -34,13 +34,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.recipes import load_recipe
-from pipeline.synth import SynthOptions, generate
+from pipeline.synth.synth import SynthOptions, generate
 from spslam.slam import SpSlam
 
 
 def load_frames(root: Path) -> tuple[list, torch.Tensor]:
     """[(rgb, depth, gt pose)] of a generated TUM-layout scene and its K."""
-    from pipeline.trajectory import read_tum
+    from pipeline.io.trajectory import read_tum
 
     _, poses = read_tum(root / "groundtruth.txt")
     rgbs, depths = sorted((root / "rgb").iterdir()), sorted((root / "depth").iterdir())

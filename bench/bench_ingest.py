@@ -18,7 +18,7 @@ from pathlib import Path
 
 from pipeline.recipes import load_recipe
 from pipeline.stages import ingest
-from pipeline.synth import SynthOptions, generate
+from pipeline.synth.synth import SynthOptions, generate
 from pipeline.workspace import Workspace
 
 

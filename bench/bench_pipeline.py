@@ -28,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from benchlib import bench_main, profile_table, source
 
+from pipeline.io.trajectory import read_tum
 from pipeline.recipes import load_recipe
 from pipeline.runner import run_chain
-from pipeline.trajectory import read_tum
 from pipeline.workspace import Workspace
 from spslam.traj_metrics import ate
 

@@ -41,12 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.mcap_io import ScanReader
+from pipeline.io.mcap_io import ScanReader
 from pipeline.recipes import load_recipe
-from pipeline.report import plot_curves
+from pipeline.report.report import plot_curves
 from pipeline.stages import ingest
 from pipeline.stages import slam as slam_stage
-from pipeline.synth import SynthOptions, generate
+from pipeline.synth.synth import SynthOptions, generate
 from pipeline.workspace import Workspace
 from spslam.meshing import clean_mesh, cull_mesh, extract_mesh, submesh
 from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics

@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from benchlib import bench_main, ingested, profile_table
 
-from pipeline.mcap_io import ScanReader
+from pipeline.io.mcap_io import ScanReader
+from pipeline.io.trajectory import read_tum
 from pipeline.stages import slam
-from pipeline.trajectory import read_tum
 from spslam.traj_metrics import ate
 
 

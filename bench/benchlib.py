@@ -13,7 +13,7 @@ from typing import Callable
 
 from pipeline.recipes import load_recipe
 from pipeline.stages import ingest
-from pipeline.synth import SynthOptions, generate
+from pipeline.synth.synth import SynthOptions, generate
 from pipeline.workspace import Workspace
 from spslam.timing import SECTIONS
 

@@ -89,7 +89,7 @@ def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: in
           device: str) -> None:
     """Generate a synthetic indoor RGB-D scene in TUM layout at OUT."""
     from pipeline.progress import progress_bar
-    from pipeline.synth import SynthOptions, generate
+    from pipeline.synth.synth import SynthOptions, generate
 
     try:
         opts = SynthOptions(frames=frames, width=width, height=height, seed=seed, noise=noise)
@@ -371,8 +371,8 @@ def status(ws: Path, as_json: bool) -> None:
                    "SLURM jobs (dask-jobqueue, settings from the batch file).")
 def batch(scans: Path, root: Path, scheduler: str) -> None:
     """Run every scan listed in SCANS (YAML) through the stage chain on a Dask cluster."""
-    from pipeline.batch import ScanFailed, run_batch
-    from pipeline.batch_spec import load_batch
+    from pipeline.batch.batch import ScanFailed, run_batch
+    from pipeline.batch.batch_spec import load_batch
 
     rows = run_batch(load_batch(scans), root, scheduler, echo=click.echo)
     failed = [r["name"] for r in rows if r["status"] != "done"]
@@ -388,7 +388,7 @@ def batch(scans: Path, root: Path, scheduler: str) -> None:
 def archive_cmd(ws: Path, out: Path) -> None:
     """Pack workspace WS (input MCAP, done stages' outputs, config, manifest, versions,
     SHA256SUMS) into one .tar.zst file OUT."""
-    from pipeline.archive import write_archive
+    from pipeline.archive.archive import write_archive
 
     info = write_archive(Workspace(ws), out)
     click.echo(f"archive: {info.members} members ({', '.join(info.stages)}), "
@@ -404,9 +404,9 @@ def archive_cmd(ws: Path, out: Path) -> None:
               help="Refuse archive members larger than this (default 8 GiB).")
 def verify(archive: Path, rerun_dir: Path | None, max_member_bytes: int | None) -> None:
     """Check ARCHIVE's hashes and manifest; with --rerun DIR, reproduce it."""
-    from pipeline.archive import verify_archive
-    from pipeline.archive_io import MAX_MEMBER_BYTES
-    from pipeline.reproduce import rerun_archive
+    from pipeline.archive.archive import verify_archive
+    from pipeline.archive.archive_io import MAX_MEMBER_BYTES
+    from pipeline.archive.reproduce import rerun_archive
 
     limit = max_member_bytes or MAX_MEMBER_BYTES
     info = verify_archive(archive, limit)

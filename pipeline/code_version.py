@@ -5,8 +5,8 @@ A stage's code is its module under ``pipeline/stages/`` and every module of ``pi
 ``import`` statements, function-level ones included, never by importing). The model stages
 (:data:`MODEL_STAGES`) take the whole ``spslam`` package, with the C kernels, whatever they
 import: they run the method, and the method's pieces reach each other through its state dicts as
-much as through imports. So a docstring edit in ``pipeline/report.py`` leaves a finished slam pass
-current (slam never imports report), while an edit in ``spslam/render.py`` reruns it.
+much as through imports. So a docstring edit in ``pipeline/report/report.py`` leaves a finished
+slam pass current (slam never imports report), while an edit in ``spslam/render.py`` reruns it.
 
 The shipped encoder weights are not code: the slam stage's key holds their sha256 (see
 ``pipeline.stages.slam.stage_config``), and later stages see a change through slam's outputs.

@@ -20,7 +20,7 @@ read (the ``export`` command).
   colours, averaged per ``voxel`` (binary PLY, metres).
 
 Everything is in the estimated world (``trajectory.txt``'s frame, metres). The trajectory is the
-final one (refine's when it is done, else slam's: :func:`pipeline.loaders.estimate_source`). The
+final one (refine's when it is done, else slam's: :func:`pipeline.io.loaders.estimate_source`). The
 output folder (default ``WS/export/<format>/``) is written beside its place and renamed into it;
 ``export.json`` in it records what it was made from.
 """
@@ -40,10 +40,10 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import StageError
-from pipeline.loaders import estimate_source
-from pipeline.mcap_io import ScanFrame, ScanReader
+from pipeline.io.loaders import estimate_source
+from pipeline.io.mcap_io import ScanFrame, ScanReader
+from pipeline.io.trajectory import read_tum
 from pipeline.progress import progress_bar
-from pipeline.trajectory import read_tum
 from pipeline.workspace import Workspace, replace_dir
 from spslam.hashing import sha256_file
 

@@ -22,7 +22,7 @@ import torch
 
 from pipeline.errors import InputError
 from pipeline.progress import progress_bar
-from pipeline.report import plot_curves
+from pipeline.report.report import plot_curves
 from spslam.config import to_dict
 from spslam.encoder import save_encoder
 from spslam.pretrain import PretrainConfig, pretrain

@@ -17,7 +17,7 @@ set from ``tmp_path_factory`` by the ``scene_cache`` fixture in conftest.py."""
 def tiny_scene(tmp_path: Path, frames: int = 4, width: int = 64, height: int = 48,
                noise: bool = False, name: str = "scene") -> Path:
     """A copy of a small generated TUM-layout scene (generated once per session)."""
-    from pipeline.synth import SynthOptions, generate
+    from pipeline.synth.synth import SynthOptions, generate
 
     key = (frames, width, height, noise)
     if key not in _CACHE:

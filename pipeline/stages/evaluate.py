@@ -14,7 +14,7 @@ and returns plain data):
 - external mode (:func:`run_external`): any system's TUM trajectory and mesh against given ground
   truth, written atomically into a folder of the user's choice (no cameras: no culling).
 
-The report shows the predicted mesh coloured by its error (:mod:`pipeline.report_pictures`).
+The report shows the predicted mesh coloured by its error (:mod:`pipeline.report.report_pictures`).
 A protocol step that cannot be applied (an unculled ground-truth mesh) is a warning in
 ``metrics.json`` (``warnings``), at the top of the report, and on the console.
 
@@ -33,14 +33,20 @@ from typing import Callable
 import numpy as np
 import trimesh
 
-from pipeline import report
 from pipeline.errors import InputError
-from pipeline.loaders import load_field, read_mesh
-from pipeline.mcap_io import DepthStream, ScanReader
+from pipeline.io.loaders import load_field, read_mesh
+from pipeline.io.mcap_io import DepthStream, ScanReader
+from pipeline.io.trajectory import read_tum, write_tum
 from pipeline.provenance import provenance, write_provenance
-from pipeline.report_pictures import mesh_error_views
-from pipeline.run_metrics import DEFINITIONS, loop_costs, model_size, read_frame_rows, stage_costs
-from pipeline.trajectory import read_tum, write_tum
+from pipeline.report import report
+from pipeline.report.report_pictures import mesh_error_views
+from pipeline.report.run_metrics import (
+    DEFINITIONS,
+    loop_costs,
+    model_size,
+    read_frame_rows,
+    stage_costs,
+)
 from pipeline.workspace import ARTIFACTS, Workspace, replace_dir, sha256_json
 from spslam.config import Config, EvalConfig, to_dict
 from spslam.hashing import sha256_file
@@ -173,7 +179,7 @@ def evaluate(traj: Path | None, gt_traj: Path | None, mesh: Path | None = None,
         no_cameras_why: why ``cameras`` is None, for the warning that the culling is skipped.
         pictures: filled (when given) with the images for the report: ``mesh_views``, the
             predicted mesh coloured by its error
-            (:func:`pipeline.report_pictures.mesh_error_views`).
+            (:func:`pipeline.report.report_pictures.mesh_error_views`).
     Returns:
         plain JSON-serialisable data: ``ate``, ``rpe``, ``reconstruction`` (each with its
         protocol, None when not computed), ``inputs``, ``series`` (per-frame data for plots) and

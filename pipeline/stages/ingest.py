@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from pipeline.errors import InputError
-from pipeline.mcap_io import ScanWriter
+from pipeline.io.mcap_io import ScanWriter
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
 from pipeline.sources import open_source

@@ -1,5 +1,5 @@
 """Stage ``mesh``: the scene model and trajectory -> a culled, cleaned, coloured mesh. They are the
-refine stage's when it is done, else the slam stage's (:func:`pipeline.loaders.estimate_source`).
+refine stage's when it is done, else the slam stage's (:func:`pipeline.io.loaders.estimate_source`).
 
 Outputs (``WS/mesh/``):
 
@@ -28,10 +28,10 @@ import torch
 import trimesh
 
 from pipeline.errors import StageError
-from pipeline.loaders import estimate_source, load_field
-from pipeline.mcap_io import DepthStream, ScanReader
+from pipeline.io.loaders import estimate_source, load_field
+from pipeline.io.mcap_io import DepthStream, ScanReader
+from pipeline.io.trajectory import read_tum
 from pipeline.provenance import provenance, write_provenance
-from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
 from spslam.meshing import clean_mesh, cull_mesh, extract_mesh, mesh_cleaner, submesh

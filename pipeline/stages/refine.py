@@ -5,7 +5,7 @@ Outputs (``WS/refine/``):
 
 - ``trajectory.txt``: the refined poses (TUM, camera-to-world, OpenCV camera frame);
 - ``model.pt``: the refined scene field's state dict;
-- ``poses.mcap``: the refined poses for Foxglove (:func:`pipeline.frames.write_trajectory_mcap`,
+- ``poses.mcap``: the refined poses for Foxglove (:func:`pipeline.io.frames.write_trajectory_mcap`,
   topic ``/refine/pose``), the final trajectory to open beside the scan;
 - ``losses.json``: the training loss of every iteration and each frame's loss on a fixed pixel
   sample before and after; ``losses.png`` plots them;
@@ -29,15 +29,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import StageError
-from pipeline.frames import write_trajectory_mcap
-from pipeline.loaders import load_field, load_pixeldb, setup_torch
-from pipeline.mcap_io import ScanReader
+from pipeline.io.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
+from pipeline.io.frames import write_trajectory_mcap
+from pipeline.io.loaders import load_field, load_pixeldb, setup_torch
+from pipeline.io.mcap_io import ScanReader
+from pipeline.io.trajectory import read_tum, write_tum
 from pipeline.progress import progress_bar
 from pipeline.provenance import config_sections, write_stage_provenance
-from pipeline.report import plot_refine_losses
-from pipeline.trajectory import read_tum, write_tum
+from pipeline.report.report import plot_refine_losses
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config
 from spslam.geometry import matrix_to_pose7, pose7_to_matrix

@@ -23,15 +23,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from pipeline.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
 from pipeline.errors import InputError, StageError
-from pipeline.frames import write_trajectory_mcap
-from pipeline.loaders import setup_torch
-from pipeline.mcap_io import ScanReader
+from pipeline.io.checkpoints import load_latest, run_checkpointed_stage, save_checkpoint
+from pipeline.io.frames import write_trajectory_mcap
+from pipeline.io.loaders import setup_torch
+from pipeline.io.mcap_io import ScanReader
+from pipeline.io.trajectory import write_tum
 from pipeline.progress import progress_bar
 from pipeline.provenance import provenance, write_provenance
-from pipeline.run_metrics import model_size
-from pipeline.trajectory import write_tum
+from pipeline.report.run_metrics import model_size
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
 from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError

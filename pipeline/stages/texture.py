@@ -15,7 +15,7 @@ in the manifest and the provenance),
 The GLB and OBJ are gravity aligned, +Y up, in metres (glTF's convention; Blender's default OBJ
 import turns +Y up into its +Z up): up comes from the ground-truth world when the scan has poses
 in a gravity-aligned one, else from the cameras' up direction
-(:func:`pipeline.frames.gltf_transform`). ``mesh_transform.json`` records the 4x4 that takes the
+(:func:`pipeline.io.frames.gltf_transform`). ``mesh_transform.json`` records the 4x4 that takes the
 estimated world (``mesh.ply``'s and ``trajectory.txt``'s frame) into theirs, and where up came
 from.
 """
@@ -35,12 +35,12 @@ import trimesh
 from PIL import Image
 
 from pipeline.errors import StageError
-from pipeline.frames import gltf_transform
-from pipeline.loaders import estimate_source, load_field, read_mesh
-from pipeline.mcap_io import ScanReader
+from pipeline.io.frames import gltf_transform
+from pipeline.io.loaders import estimate_source, load_field, read_mesh
+from pipeline.io.mcap_io import ScanReader
+from pipeline.io.trajectory import read_tum
 from pipeline.provenance import config_sections, write_stage_provenance
-from pipeline.report import plot_texture_preview
-from pipeline.trajectory import read_tum
+from pipeline.report.report import plot_texture_preview
 from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config
 from spslam.meshing import clean_mesh

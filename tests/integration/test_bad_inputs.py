@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import zstandard
 
-from pipeline.mcap_io import METADATA_NAME, ScanReader, ScanWriter
+from pipeline.io.mcap_io import METADATA_NAME, ScanReader, ScanWriter
 from tests.helpers import assert_one_line_error, run_cli
 
 FAST = ["mapping.iters_first=10", "mapping.iters=2", "tracking.iters=2", "tracking.pixels=64",
@@ -37,7 +37,7 @@ FAST_SETS = [a for s in FAST for a in ("--set", s)]
 def shared(tmp_path_factory):
     """A 3-frame 32x24 generated scene, its ingested workspace and an archive of it (built once)."""
     from pipeline.cli import main
-    from pipeline.synth import SynthOptions, generate
+    from pipeline.synth.synth import SynthOptions, generate
 
     root = tmp_path_factory.mktemp("bad-inputs")
     scene = root / "scene"
@@ -510,7 +510,7 @@ def test_a_wrong_structured_checkpoint_is_skipped(shared, tmp_path, capsys):
     """A checkpoint with a valid .sha256 but no 'slam' state is skipped with a warning."""
     import torch
 
-    from pipeline.checkpoints import save_checkpoint
+    from pipeline.io.checkpoints import save_checkpoint
     from pipeline.recipes import load_saved
     from pipeline.stages.slam import stage_config
 
@@ -529,8 +529,8 @@ def test_a_wrong_structured_checkpoint_is_skipped(shared, tmp_path, capsys):
 
 
 def test_duplicate_timestamps_and_non_unit_quaternions_warn(shared, tmp_path):
+    from pipeline.io.trajectory import read_tum
     from pipeline.sources import tum
-    from pipeline.trajectory import read_tum
 
     box = Box(tmp_path, shared)
     scene = box.scene()

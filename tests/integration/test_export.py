@@ -12,8 +12,8 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from pipeline.mcap_io import ScanReader
-from pipeline.trajectory import read_tum
+from pipeline.io.mcap_io import ScanReader
+from pipeline.io.trajectory import read_tum
 from tests.helpers import assert_one_line_error, run_cli, tiny_scene
 from tests.helpers_mcap import messages, named_frames, parents, reachable, tf_edges, transforms
 
@@ -156,7 +156,7 @@ def test_open3d_camera_trajectory_reads_back(done_ws, tmp_path, capsys):
 def test_fused_ply_lies_on_the_ground_truth_surface(done_ws, tmp_path, capsys):
     """The cloud, taken into the ground-truth world by the trajectory's alignment, lies on the
     generated room's mesh."""
-    from pipeline.frames import align_worlds
+    from pipeline.io.frames import align_worlds
 
     ws, scene = done_ws
     out = _export(capsys, tmp_path, ws, "ply", "--voxel", "0.05")
@@ -272,9 +272,9 @@ def test_foxglove_frames_line_up_and_poses_mcap_holds_the_final_trajectory(done_
 def test_model_size_is_one_number(done_ws):
     """The slam log and summary, and eval's run metrics, count the same thing: the saved model's
     parameters at 4 bytes."""
-    from pipeline.loaders import load_field
+    from pipeline.io.loaders import load_field
     from pipeline.recipes import load_saved
-    from pipeline.run_metrics import model_size
+    from pipeline.report.run_metrics import model_size
 
     ws, _ = done_ws
     rec = json.loads((ws / "manifest.json").read_text())["stages"]["slam"]["result"]

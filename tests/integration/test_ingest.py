@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.mcap_io import ScanReader
+from pipeline.io.mcap_io import ScanReader
 from pipeline.workspace import Workspace
 from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_scene
 
@@ -206,7 +206,7 @@ def test_killed_ingest_reruns_to_a_complete_mcap(tmp_path, capsys):
     ws = tmp_path / "ws"
     # killed after 20 of the 40 frames are written to the temp MCAP
     kill_cli_after(["ingest", scene, ws, "--set", "ingest.compression=none"],
-                   "pipeline.mcap_io:ScanWriter.write_frame", calls=20)
+                   "pipeline.io.mcap_io:ScanWriter.write_frame", calls=20)
     assert list(ws.glob(".tmp-ingest-*/scan.mcap"))
     assert _manifest_status(ws) == "running"
     assert not (ws / "ingest" / "scan.mcap").exists()

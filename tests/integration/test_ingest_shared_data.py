@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.mcap_io import ScanReader
+from pipeline.io.mcap_io import ScanReader
 from tests.helpers import run_cli
 
 CASES = [

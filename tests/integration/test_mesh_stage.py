@@ -90,8 +90,8 @@ def test_mesh_f1_on_generated_scene(tmp_path):
     """Paper settings on 20 frames at 160x120: F1 at 5 cm of the mesh, moved into the ground-truth
     world by the first frame (the slam world is the first camera's), against the GT mesh culled to
     the GT cameras (the slam pass takes about a minute on 2 cores)."""
-    from pipeline.mcap_io import ScanReader
-    from pipeline.trajectory import read_tum
+    from pipeline.io.mcap_io import ScanReader
+    from pipeline.io.trajectory import read_tum
     from spslam.recon_metrics import cull_to_cameras, reconstruction_metrics
     from spslam.traj_metrics import ate
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.trajectory import read_tum
+from pipeline.io.trajectory import read_tum
 from tests.helpers import assert_one_line_error, kill_cli_after, run_cli, tiny_scene
 
 # small, but enough mapping for the decoders to learn a zero crossing (the mesh stage needs one)
@@ -94,7 +94,7 @@ def test_killed_refine_resumes_to_identical_result(slammed_ws, tmp_path, capsys)
     ws_b = _copy(slammed_ws, tmp_path, "ws_b")
 
     # killed right after the checkpoint of iteration 6 (the second one) is complete
-    kill_cli_after(["refine", ws_b, *args], "pipeline.checkpoints:save_checkpoint", calls=2)
+    kill_cli_after(["refine", ws_b, *args], "pipeline.io.checkpoints:save_checkpoint", calls=2)
     rec = json.loads((ws_b / "manifest.json").read_text())["stages"]["refine"]
     assert rec["status"] == "running" and not (ws_b / "refine").exists()
     code, out, err = run_cli(capsys, "refine", ws_b, *args)

@@ -47,7 +47,7 @@ def test_run_chain_then_rerun_does_nothing(tmp_path, capsys):
 
 
 def test_run_passes_ingest_options(tmp_path, capsys):
-    from pipeline.mcap_io import ScanReader
+    from pipeline.io.mcap_io import ScanReader
 
     scene = tiny_scene(tmp_path, frames=6)
     ws = tmp_path / "ws"

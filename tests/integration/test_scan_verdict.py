@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.io.trajectory import read_tum
 from pipeline.recipes import load_recipe
-from pipeline.trajectory import read_tum
 from spslam.slam import SpSlam
 from tests.helpers import run_cli, tiny_scene
 

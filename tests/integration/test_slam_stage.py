@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.checkpoints import list_checkpoints
-from pipeline.mcap_io import ScanReader
-from pipeline.trajectory import read_tum
+from pipeline.io.checkpoints import list_checkpoints
+from pipeline.io.mcap_io import ScanReader
+from pipeline.io.trajectory import read_tum
 from tests.helpers import assert_one_line_error, copy_sources, kill_cli_after, run_cli, tiny_scene
 
 FAST = ["--set", "mapping.iters_first=4", "--set", "mapping.iters=2", "--set", "tracking.iters=2",
@@ -61,7 +61,7 @@ def test_slam_reruns_for_its_own_code_only(tmp_path, capsys, monkeypatch):
     code, _, err = run_cli(capsys, "slam", ws, *FAST)
     assert code == 0, err
     monkeypatch.setattr(code_version, "PROJECT_ROOT",
-                        copy_sources(tmp_path / "src-a", edit="pipeline/report.py"))
+                        copy_sources(tmp_path / "src-a", edit="pipeline/report/report.py"))
     code, out, err = run_cli(capsys, "slam", ws, *FAST)
     assert code == 0 and "up to date" in out, err
     monkeypatch.setattr(code_version, "PROJECT_ROOT",
@@ -106,7 +106,7 @@ def _killed_after_two_checkpoints(tmp_path, capsys, frames: int) -> tuple[Path, 
     code, _, err = run_cli(capsys, "slam", ws_a, *FAST)
     assert code == 0, err
     _, ws_b = _ingested(tmp_path, capsys, "ws_b", frames=frames)
-    kill_cli_after(["slam", ws_b, *FAST], "pipeline.checkpoints:save_checkpoint", calls=2)
+    kill_cli_after(["slam", ws_b, *FAST], "pipeline.io.checkpoints:save_checkpoint", calls=2)
     assert json.loads((ws_b / "manifest.json").read_text())["stages"]["slam"]["status"] == "running"
     return ws_a, ws_b
 

@@ -55,7 +55,7 @@ def test_texture_outputs_load_back_with_uvs_and_texture(meshed_ws, tmp_path, cap
     import open3d as o3d
     from trimesh.visual.color import uv_to_color
 
-    from pipeline.loaders import load_field
+    from pipeline.io.loaders import load_field
     from pipeline.recipes import load_saved
     from spslam.texturing import bake_field
 

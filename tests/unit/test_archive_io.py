@@ -4,9 +4,9 @@ import tarfile
 
 import pytest
 
-from pipeline.archive_io import extract, read_archive
+from pipeline.archive.archive_io import extract, read_archive
+from pipeline.archive.reproduce import compare_metrics, compare_trajectories
 from pipeline.errors import ArchiveError
-from pipeline.reproduce import compare_metrics, compare_trajectories
 from tests.archive_helpers import build_tar, write_zst
 from tests.helpers import assert_one_line_error, run_cli
 

@@ -1,8 +1,8 @@
 """The SLURM job script a batch file configures, and the split of a chain into tasks."""
 
-from pipeline.batch import segments
-from pipeline.batch_spec import load_batch
-from pipeline.cluster import slurm_cluster
+from pipeline.batch.batch import segments
+from pipeline.batch.batch_spec import load_batch
+from pipeline.batch.cluster import slurm_cluster
 
 SLURM_YAML = """
 options:
@@ -68,8 +68,8 @@ class _RecordingClient:
 
 
 def test_cuda_scans_ask_for_the_gpu_resource(tmp_path):
-    from pipeline.batch import submit_scan
-    from pipeline.batch_spec import ScanSpec
+    from pipeline.batch.batch import submit_scan
+    from pipeline.batch.batch_spec import ScanSpec
 
     client = _RecordingClient()
     scan = ScanSpec("s", str(tmp_path), overrides=("device=cuda",))
@@ -114,7 +114,7 @@ def test_slurm_defaults_one_thread_per_process_and_a_lifetime(tmp_path):
 def test_walltime_parsing():
     import pytest
 
-    from pipeline.cluster import lifetime_args, walltime_seconds
+    from pipeline.batch.cluster import lifetime_args, walltime_seconds
     from pipeline.errors import BatchError
 
     assert walltime_seconds("02:00:00") == 7200 and walltime_seconds("30") == 1800
@@ -129,7 +129,7 @@ def test_walltime_parsing():
 def test_batch_summary_lists_the_scans_to_look_at(tmp_path):
     import json
 
-    from pipeline.batch import write_summary
+    from pipeline.batch.batch import write_summary
 
     def row(name, verdict, reason="", frames=(), status="done"):
         return {"name": name, "status": status, "ate_rmse_m": None, "f1_pct": None,

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.checkpoints import list_checkpoints, load_latest, save_checkpoint
 from pipeline.errors import InputError
-from pipeline.trajectory import read_tum, write_tum
+from pipeline.io.checkpoints import list_checkpoints, load_latest, save_checkpoint
+from pipeline.io.trajectory import read_tum, write_tum
 
 
 def _state(i):

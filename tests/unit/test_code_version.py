@@ -29,7 +29,7 @@ def test_a_copy_of_the_tree_has_the_same_versions(tmp_path, real_versions):
 
 
 def test_report_edit_reruns_only_the_stages_that_import_report(tmp_path, real_versions):
-    root = copy_sources(tmp_path, edit="pipeline/report.py")
+    root = copy_sources(tmp_path, edit="pipeline/report/report.py")
     new = _versions(root)
     assert {s for s in STAGES if new[s] != real_versions[s]} == {"refine", "texture", "eval"}
     assert cv.code_version(None, root) != cv.code_version()
@@ -44,7 +44,8 @@ def test_method_edit_reruns_every_model_stage(tmp_path, real_versions, rel):
 def test_stage_sources_follow_imports():
     rel = {s: {p.relative_to(cv.PROJECT_ROOT).as_posix() for p in cv.stage_sources(s)}
            for s in STAGES}
-    assert "pipeline/stages/slam.py" in rel["slam"] and "pipeline/report.py" not in rel["slam"]
+    assert "pipeline/stages/slam.py" in rel["slam"]
+    assert "pipeline/report/report.py" not in rel["slam"]
     assert "pipeline/stages/refine.py" not in rel["slam"]
     assert {"pipeline/__init__.py", "pipeline/stages/__init__.py", "pipeline/workspace.py",
             "spslam/native/kernels.c", "spslam/render.py"} <= rel["slam"]
@@ -80,7 +81,8 @@ def test_stage_key_follows_the_stage_code(tmp_path, monkeypatch):
     ws = Workspace(tmp_path / "ws")
     quiet = {"log": lambda m: None}
     assert not ws.run_stage("slam", {"a": 1}, {}, _trajectory, **quiet).skipped
-    monkeypatch.setattr(cv, "PROJECT_ROOT", copy_sources(tmp_path / "a", "pipeline/report.py"))
+    edited = copy_sources(tmp_path / "a", "pipeline/report/report.py")
+    monkeypatch.setattr(cv, "PROJECT_ROOT", edited)
     assert ws.run_stage("slam", {"a": 1}, {}, _trajectory, **quiet).skipped
     assert ws.record("slam")["status"] == "done"
     monkeypatch.setattr(cv, "PROJECT_ROOT", copy_sources(tmp_path / "b", "spslam/render.py"))

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.frames import (
+from pipeline.io.frames import (
     Y_UP,
     align_worlds,
     cameras_up,
@@ -13,7 +13,7 @@ from pipeline.frames import (
     rotation_between,
     write_trajectory_mcap,
 )
-from pipeline.mcap_io import POSES_METADATA_NAME, ScanWriter
+from pipeline.io.mcap_io import POSES_METADATA_NAME, ScanWriter
 from tests.helpers_mcap import messages, named_frames, parents, reachable, tf_edges, transforms
 
 

@@ -4,7 +4,7 @@ import pytest
 from mcap.reader import make_reader
 
 from pipeline.errors import InputError
-from pipeline.mcap_io import ScanReader, ScanWriter
+from pipeline.io.mcap_io import ScanReader, ScanWriter
 
 K = np.array([[50.0, 0, 15.5], [0, 51.0, 11.5], [0, 0, 1]])
 

@@ -25,7 +25,7 @@ def slam_pass(tmp_path_factory):
     """(K, state dict) of a SLAM pass over 6 generated 48x36 frames."""
     import cv2
 
-    from pipeline.synth import SynthOptions, generate
+    from pipeline.synth.synth import SynthOptions, generate
 
     root = tmp_path_factory.mktemp("refine") / "scene"
     generate(root, SynthOptions(frames=6, width=48, height=36))

@@ -4,7 +4,13 @@ import re
 
 import numpy as np
 
-from pipeline.report import metric_rows, plot_ate, plot_tracking, plot_trajectory, write_report
+from pipeline.report.report import (
+    metric_rows,
+    plot_ate,
+    plot_tracking,
+    plot_trajectory,
+    write_report,
+)
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -69,7 +75,7 @@ def test_metric_rows_flatten_and_format():
 
 
 def test_summary_rows_have_units_and_skip_missing():
-    from pipeline.report import summary_rows
+    from pipeline.report.report import summary_rows
 
     rows = dict(summary_rows({"ate": {"rmse": 0.0123, "max": 0.05}, "reconstruction": None,
                               "run": {"average_fps": 1.5, "peak_gpu_mb": None}}))
@@ -77,7 +83,7 @@ def test_summary_rows_have_units_and_skip_missing():
 
 
 def test_verdict_at_the_top_of_the_report_and_in_the_headline(tmp_path):
-    from pipeline.report import headline, verdict_text
+    from pipeline.report.report import headline, verdict_text
 
     health = {"verdict": "suspect", "reason": "2 of 40 frames flagged (off_map 2)",
               "flagged_frames": [7, 8], "counts": {"off_map": 2}}

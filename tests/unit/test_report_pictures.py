@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline import report_pictures as rp
-from pipeline.report import write_outputs
+from pipeline.report import report_pictures as rp
+from pipeline.report.report import write_outputs
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

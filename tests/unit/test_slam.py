@@ -17,8 +17,8 @@ FAST = ["mapping.iters_first=3", "mapping.iters=2", "tracking.iters=2", "trackin
 def frames(tmp_path_factory):
     import cv2
 
-    from pipeline.synth import SynthOptions, generate
-    from pipeline.trajectory import read_tum
+    from pipeline.io.trajectory import read_tum
+    from pipeline.synth.synth import SynthOptions, generate
 
     root = tmp_path_factory.mktemp("slam") / "scene"
     generate(root, SynthOptions(frames=6, width=48, height=36))

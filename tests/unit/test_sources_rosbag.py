@@ -508,7 +508,7 @@ def test_unsupported_distortion_model_is_refused_and_zero_distortion_passes(tmp_
 
 
 def test_topic_config_keys_through_ingest(tmp_path, capsys):
-    from pipeline.mcap_io import ScanReader
+    from pipeline.io.mcap_io import ScanReader
     from spslam.config import ConfigError, IngestConfig, from_dict
     from tests.helpers import assert_one_line_error, run_cli
 

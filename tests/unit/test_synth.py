@@ -11,11 +11,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from pipeline import synth
 from pipeline.errors import InputError
-from pipeline.synth import SynthOptions, generate
-from pipeline.synth_raycast import Open3dCaster, TorchCaster, coarse_mesh
-from pipeline.synth_scene import build_scene, cylinder_mesh, scene_mesh, sphere_mesh
+from pipeline.synth import synth
+from pipeline.synth.synth import SynthOptions, generate
+from pipeline.synth.synth_raycast import Open3dCaster, TorchCaster, coarse_mesh
+from pipeline.synth.synth_scene import build_scene, cylinder_mesh, scene_mesh, sphere_mesh
 
 TINY = dict(frames=6, width=64, height=48)
 

@@ -21,7 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from pipeline.report_pictures import plot_frames, plot_mesh_views
+from pipeline.report.report_pictures import plot_frames, plot_mesh_views
 from pipeline.workspace import ARTIFACTS
 
 __all__ = ["plot_trajectory", "plot_ate", "plot_tracking", "plot_refine_losses",
@@ -342,8 +342,8 @@ def write_outputs(out_dir: Path, metrics: dict, frame_rows: Sequence[dict] | Non
             ``rendering`` in workspace mode); its ``series`` feed the plots.
         frame_rows: the slam stage's ``frames.csv`` rows, for the tracking plot.
         pictures: images that stay out of metrics.json: ``mesh_views`` (the mesh coloured by
-            its error, :func:`pipeline.report_pictures.plot_mesh_views`) and ``frames`` (input
-            beside rendering, :func:`pipeline.report_pictures.plot_frames`).
+            its error, :func:`pipeline.report.report_pictures.plot_mesh_views`) and ``frames``
+            (input beside rendering, :func:`pipeline.report.report_pictures.plot_frames`).
     """
     names = ARTIFACTS["eval"]
     out_dir = Path(out_dir)

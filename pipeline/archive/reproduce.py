@@ -25,13 +25,13 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.archive import CONFIG, MANIFEST, done_stages, verify_archive
-from pipeline.archive_io import MAX_MEMBER_BYTES, extract
+from pipeline.archive.archive import CONFIG, MANIFEST, done_stages, verify_archive
+from pipeline.archive.archive_io import MAX_MEMBER_BYTES, extract
 from pipeline.code_version import code_version
 from pipeline.errors import ArchiveError
+from pipeline.io.trajectory import read_tum
 from pipeline.recipes import load_saved
 from pipeline.runner import run_chain
-from pipeline.trajectory import read_tum
 from pipeline.workspace import ARTIFACTS, Workspace, atomic_write_text
 
 POSE_TOL = 1e-3

@@ -19,7 +19,7 @@ import contextlib
 import os
 from typing import Iterator
 
-from pipeline.batch_spec import BatchSpec
+from pipeline.batch.batch_spec import BatchSpec
 from pipeline.errors import BatchError
 
 GPU = "GPU"

@@ -1,4 +1,4 @@
-"""The procedural indoor scene behind the synthetic RGB-D generator (:mod:`pipeline.synth`).
+"""The procedural indoor scene behind the synthetic RGB-D generator (:mod:`pipeline.synth.synth`).
 
 World frame: metres, z up, floor at z = 0. The room spans x in [-2.5, 2.5], y in [-2, 2] and
 z in [0, 2.7]; its six surfaces face inwards, furniture faces outwards. The camera moves in the

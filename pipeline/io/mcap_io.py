@@ -13,7 +13,7 @@ as the message sequence number:
 
 The frames (:data:`FRAME_WORLD` and the rest): ``world`` is the ground-truth world; images and
 calibration are in ``camera``. A trajectory MCAP (the slam and refine stages' ``poses.mcap``,
-:func:`pipeline.frames.write_trajectory_mcap`) publishes world -> ``<stage>_world`` (the
+:func:`pipeline.io.frames.write_trajectory_mcap`) publishes world -> ``<stage>_world`` (the
 estimated world, aligned to the ground truth when the scan has it, else the identity) and
 ``<stage>_world`` -> ``camera_<stage>``, and, for a scan without ground truth,
 ``camera_<stage>`` -> camera: every frame a message names is reachable in /tf from ``world`` once

@@ -1,7 +1,8 @@
 """Deterministic synthetic RGB-D sequences in TUM RGB-D layout, with exact ground truth.
 
-A seeded room (:mod:`pipeline.synth_scene`) is ray cast (:mod:`pipeline.synth_raycast`: open3d on
-the CPU, or torch on any device where open3d is missing) from a smooth hand-held camera path.
+A seeded room (:mod:`pipeline.synth.synth_scene`) is ray cast
+(:mod:`pipeline.synth.synth_raycast`: open3d on the CPU, or torch on any device where open3d is
+missing) from a smooth hand-held camera path.
 Conventions, shared with the rest of the project:
 
 - poses are camera-to-world 4x4 in the OpenCV camera frame (x right, y down, z forward); the world
@@ -35,8 +36,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InputError
-from pipeline.synth_raycast import make_caster
-from pipeline.synth_scene import Scene, build_scene, scene_mesh, surface_colour, write_ply
+from pipeline.synth.synth_raycast import make_caster
+from pipeline.synth.synth_scene import Scene, build_scene, scene_mesh, surface_colour, write_ply
 
 VERSION = 1
 DEPTH_SCALE = 5000
@@ -183,7 +184,7 @@ def camera_poses(seed: int, times: np.ndarray, caster) -> np.ndarray:
     """Camera-to-world poses (N, 4, 4) at ``times`` (N,) seconds. The path is periodic; parameters
     are redrawn (deterministically) until the whole loop keeps ``MIN_CLEARANCE`` from every surface
     and, sampled at 30 Hz, moves less than ``MAX_STEP`` metres and ``MAX_TURN`` degrees per step.
-    ``caster`` is a :mod:`pipeline.synth_raycast` caster of the scene."""
+    ``caster`` is a :mod:`pipeline.synth.synth_raycast` caster of the scene."""
     rng = np.random.default_rng([seed, 1])
     loop = np.arange(int(PATH_PERIOD * 30) + 1) / 30.0
     for _ in range(50):
@@ -235,7 +236,7 @@ def pixel_rays(intr: dict) -> np.ndarray:
 
 
 def render(scene: Scene, caster, pose: np.ndarray, rays: np.ndarray):
-    """Ray cast one view with a :mod:`pipeline.synth_raycast` caster. ``rays`` (H, W, 3) from
+    """Ray cast one view with a :mod:`pipeline.synth.synth_raycast` caster. ``rays`` (H, W, 3) from
     :func:`pixel_rays`, ``pose`` camera-to-world 4x4.
 
     Returns ``depth`` (H, W) float64 z-depth in metres (0 where nothing is hit), ``rgb`` (H, W, 3)
@@ -387,7 +388,7 @@ def generate(
     so a crash never leaves a half-written sequence at ``out``. ``progress(done, total)`` is called
     after each frame. The same options and ray caster give byte-identical files; ``raycaster``
     (open3d, torch or auto) and ``device`` choose the caster
-    (:func:`pipeline.synth_raycast.make_caster`);
+    (:func:`pipeline.synth.synth_raycast.make_caster`);
     the two casters' images agree to float rounding (a depth unit at a few silhouette pixels)."""
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):

@@ -1,7 +1,8 @@
 """``spslam-pipeline batch``: many scans on a Dask distributed cluster, one workspace each.
 
 Each scan's task runs ``spslam-pipeline run`` for its stage range in ``ROOT/<name>`` in a child
-process of the worker (:mod:`pipeline.scan_process`): native libraries run on a main thread, torch
+process of the worker (:mod:`pipeline.batch.scan_process`): native libraries run on a main
+thread, torch
 settings and memory are per scan, and a child that crashes fails its scan only. A rerun skips
 current stages and resumes interrupted ones through that workspace's manifest. A scan's chain is
 split into tasks by the resources its stages need: with ``device: cuda`` the stages that run the
@@ -27,10 +28,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.batch_spec import BatchSpec, ScanSpec
-from pipeline.cluster import GPU, open_client
+from pipeline.batch.batch_spec import BatchSpec, ScanSpec
+from pipeline.batch.cluster import GPU, open_client
+from pipeline.batch.scan_process import describe_exit
 from pipeline.errors import PipelineError
-from pipeline.scan_process import describe_exit
 from pipeline.workspace import Workspace, atomic_write_text
 
 # Stages that run the scene model on cfg.device; with cuda they need a GPU worker.
@@ -107,9 +108,10 @@ def compute_seconds(ws: Workspace, stages: tuple[str, ...]) -> float | None:
 
 def run_segment(scan: dict, root: str, stages: tuple[str, ...], prev: dict | None = None) -> dict:
     """Worker task: run ``stages`` of one scan's chain in ``root/<name>`` in a child process (see
-    :mod:`pipeline.scan_process`). Raises ScanFailed with the child's exit status and log tail.
+    :mod:`pipeline.batch.scan_process`). Raises ScanFailed with the child's exit status and log
+    tail.
     ``prev`` is the result of the scan's previous task (it orders the tasks)."""
-    from pipeline.scan_process import run_child, run_command
+    from pipeline.batch.scan_process import run_child, run_command
 
     t0 = time.perf_counter()
     spec = ScanSpec(**scan)

@@ -1,4 +1,5 @@
-"""Ray casting of the generated room (:mod:`pipeline.synth_scene`): two interchangeable backends.
+"""Ray casting of the generated room (:mod:`pipeline.synth.synth_scene`): two interchangeable
+backends.
 
 - :class:`Open3dCaster`: open3d's Embree scene on the CPU (fast there; the default when open3d is
   installed).
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from pipeline.synth_scene import Scene
+from pipeline.synth.synth_scene import Scene
 
 _EPS = 1e-12
 Hits = tuple[np.ndarray, np.ndarray, np.ndarray]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.mcap_io import FRAME_CAMERA, FRAME_WORLD, POSES_METADATA_NAME, ScanWriter
+from pipeline.io.mcap_io import FRAME_CAMERA, FRAME_WORLD, POSES_METADATA_NAME, ScanWriter
 
 GT_UP: dict[str, tuple[float, float, float]] = {"tum": (0.0, 0.0, 1.0)}
 """Scan formats whose ground-truth world is gravity aligned, and its up axis there: TUM's motion

@@ -23,7 +23,12 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.archive_io import MAX_MEMBER_BYTES, name_problem, read_archive, write_archive_file
+from pipeline.archive.archive_io import (
+    MAX_MEMBER_BYTES,
+    name_problem,
+    read_archive,
+    write_archive_file,
+)
 from pipeline.code_version import code_version
 from pipeline.errors import ArchiveError, StageError
 from pipeline.provenance import package_versions

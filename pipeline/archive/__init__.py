@@ -1,0 +1,1 @@
+"""Self-checking scan archives: writing, safe reading, `verify --rerun`."""

@@ -1,0 +1,1 @@
+"""Many scans on Dask: the batch file, the cluster, one child process per scan."""

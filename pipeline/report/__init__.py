@@ -1,0 +1,1 @@
+"""What eval writes for people: run metrics, plots and the report."""
