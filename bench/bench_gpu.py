@@ -72,7 +72,7 @@ class SyncCounter:
     """Counts CUDA host-device synchronisations (``set_sync_debug_mode("warn")`` warnings) by the
     SLAM-loop timing section they happen in and by the innermost line of spslam/ or pipeline/."""
 
-    def __init__(self):
+    def __init__(self) -> None:
         self.by_section: Counter = Counter()
         self.by_line: Counter = Counter()
         self._stack: list[str] = []
