@@ -329,6 +329,15 @@ def _record(args, torch, name: str, stamp: str) -> dict:
     return res
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when it lies inside it (results name no machine's
+    folders), else its name."""
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return path.name
+
+
 def _scene(args) -> tuple[Path, dict]:
     """The scene folder (``--scene``, or generated with the torch ray caster on the device into
     the work folder) and its description."""
@@ -338,7 +347,8 @@ def _scene(args) -> tuple[Path, dict]:
         meta = json.loads((args.scene / "synth.json").read_text())
         opts = meta["options"]
         return args.scene, {**{k: opts[k] for k in ("frames", "width", "height", "seed", "noise")},
-                            "path": str(args.scene), "raycaster": meta.get("raycaster", "open3d")}
+                            "path": _shown(args.scene),
+                            "raycaster": meta.get("raycaster", "open3d")}
     o = SynthOptions(frames=args.frames, width=args.width, height=args.height, seed=args.seed,
                      noise=args.noise)
     scene = args.work / "scene"
