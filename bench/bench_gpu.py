@@ -11,7 +11,7 @@ stage, the stages' wall times, ATE and F1, beside the CPU numbers of the same sc
 check (ATE within 0.1 cm, F1 within 0.5 points). The JSON is rewritten after every step, so a run
 cut short still leaves what it measured.
 
-On CUDA, ``torch.cuda.set_sync_debug_mode("warn")`` is on during the slam and refine stages and
+On CUDA, ``torch.cuda.set_sync_debug_mode("warn")`` is on during ingest and the slam stage and
 every host-device synchronisation is counted by the section of the SLAM loop it happened in
 (spslam.timing's sections: track_forward, map_backward, ...) and by the line of our code that
 caused it; the counts per tracking and mapping iteration go into the results.
@@ -257,10 +257,7 @@ def main() -> int:
         return 2
     stamp = time.strftime("%Y-%m-%d")
     name = _device_name(torch, args.device)
-    args.out.mkdir(parents=True, exist_ok=True)
-    # a CPU run is the reference of a GPU run (or the script's check), never a GPU result
-    base = args.out / (f"gpu-{stamp}-{_slug(name)}" if args.device.startswith("cuda")
-                       else f"cpu-reference-for-gpu-{stamp}-{_slug(platform.node())}")
+    base = _results_base(args, name, stamp)
     res = _record(args, torch, name, stamp)
 
     def save() -> None:
@@ -282,8 +279,11 @@ def main() -> int:
         cfg = load_recipe(args.recipe, res["overrides"])
         ws = Workspace(args.work / "ws")
         t0 = time.perf_counter()
+        # syncs are counted over ingest and slam only, so that the per-iteration figures are the
+        # SLAM loop's (refine's iterations would otherwise count as mapping iterations)
         with sync.counting(torch) if sync else contextlib.nullcontext():
-            run_chain(ws, cfg, src=scene, gt_mesh=scene / "mesh.ply", echo=print)
+            run_chain(ws, cfg, src=scene, stop="slam", echo=print)
+        run_chain(ws, cfg, src=scene, start="refine", gt_mesh=scene / "mesh.ply", echo=print)
         chain_s = time.perf_counter() - t0
         res["step"] = "results"
         res["result"] = _results(ws, cfg, chain_s)
@@ -304,6 +304,15 @@ def main() -> int:
     print(_markdown(res))
     print(f"written to {base}.json / .md")
     return 0
+
+
+def _results_base(args, name: str, stamp: str) -> Path:
+    """The results files' path without extension. A CPU run is the reference of a GPU run (or
+    the script's check), never named as a GPU result."""
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.device.startswith("cuda"):
+        return args.out / f"gpu-{stamp}-{_slug(name)}"
+    return args.out / f"cpu-reference-for-gpu-{stamp}-{_slug(platform.node())}"
 
 
 def _failed(res: dict, error: BaseException, sync: SyncCounter | None) -> None:

@@ -42,9 +42,10 @@ def coarse_mesh(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     offset = np.einsum("nc,nc->n", normal, tri[:, 0])
     key = np.round(np.concatenate([normal, offset[:, None]], axis=1), 9)
     _, group = np.unique(key, axis=0, return_inverse=True)
+    order = np.argsort(group.reshape(-1), kind="stable")  # the triangles of each plane, in order
+    starts = np.flatnonzero(np.diff(group.reshape(-1)[order], prepend=-1))
     out = []
-    for g in range(group.max() + 1 if len(group) else 0):
-        members = np.flatnonzero(group.reshape(-1) == g)
+    for members in np.split(order, starts[1:]) if len(order) else []:
         rect = _tiled_rectangle(tri[members], normal[members[0]], area2[members].sum() / 2)
         out.append(tri[members] if rect is None else rect)
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
