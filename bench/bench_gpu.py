@@ -52,6 +52,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
+NO_ODOMETRY = ["tracking.odometry=none", "tracking.recover_ratio=0"]
+"""Overrides every run of this bench starts with (see main)."""
 TOLERANCE = {"ate_rmse_cm": 0.1, "f1": 0.5}
 """Largest |GPU - CPU| difference accepted on the same scene (ATE in cm, F1 in points)."""
 
@@ -237,7 +239,12 @@ def _arguments() -> argparse.Namespace:
                     help="run as on a machine without this package (repeatable; the GPU machine "
                          "lacks open3d, pymeshlab and dask): its imports fail")
     ap.add_argument("--no-sync-check", action="store_true", help="do not count CUDA syncs")
-    return ap.parse_args()
+    args = ap.parse_args()
+    # tracking's odometry start needs open3d, which the GPU machine lacks: both sides of the
+    # comparison track with the paper's start (the committed CPU reference, 2026-12-17, predates
+    # the odometry settings and equals these); a later --set still wins
+    args.sets = [*NO_ODOMETRY, *args.sets]
+    return args
 
 
 def main() -> int:

@@ -52,7 +52,9 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
         "fps": round(res.frames / wall, 3), "wall_s": round(wall, 1),
         "track_ms_per_iter": s.get("track_ms_per_iter"),
         "map_ms_per_iter": s.get("map_ms_per_iter"),
-        "voxels": s.get("voxels"), "model_mb": s.get("model_mb"), "pixeldb_mb": s.get("pixeldb_mb"),
+        "voxels": s.get("voxels"), "model_mb": s.get("model_mb"),
+        "model_volume_mb": s.get("model_volume_mb"),
+        "model_triplane_mb": s.get("model_triplane_mb"), "pixeldb_mb": s.get("pixeldb_mb"),
         "steady_fps": s.get("steady_fps"), "frame_ms_per_hundred": s.get("frame_ms_per_hundred"),
         "profile_ms_per_frame": s.get("profile_ms_per_frame"),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
@@ -61,7 +63,8 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
 
 def _table(rows: list[dict]) -> str:
     cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "fps", "steady_fps",
-            "track_ms_per_iter", "map_ms_per_iter", "voxels", "model_mb", "peak_rss_mb"]
+            "track_ms_per_iter", "map_ms_per_iter", "voxels", "model_mb", "model_volume_mb",
+            "model_triplane_mb", "peak_rss_mb"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join(str(r.get(c, r.get("skipped", ""))) for c in cols) + " |")

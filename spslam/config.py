@@ -175,6 +175,18 @@ class TrackingConfig(Checked):
     """False (default) draws one batch of pixels per frame, so the losses compared to keep the
     best pose are of the same pixels; True draws new pixels every iteration (the paper). False
     tracked better (README, "Defaults, measured")."""
+    odometry: Literal["none", "first", "always"] = "first"
+    """Where frame-to-frame RGB-D odometry (:mod:`spslam.odometry`) gives the tracking start:
+    'none' (the paper: the constant-velocity prediction, or the previous pose for a frame
+    without one), 'first' (default, not in the paper: frames without a velocity prediction,
+    i.e. frame 1, or every frame with const_velocity off), 'always' (every frame; the prediction
+    is odometry's initial guess; about 0.3 s per 640x480 frame on 2 CPU cores). Where odometry
+    fails the usual start is kept. Measured: README, "Defaults, measured"."""
+    recover_ratio: NonNeg = 3.0
+    """Re-track a frame whose tracked loss exceeds this multiple of the running median
+    (``health.loss_window`` frames, the ``loss_spike`` flag's rule) from the odometry start, with
+    ``iters_no_velocity`` iterations, and keep the result of lower loss; 0 (the paper) turns it
+    off. Not in the paper."""
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ from spslam.health import (
     scan_verdict,
 )
 from spslam.mapping import map_step
+from spslam.odometry import require_open3d, rgbd_odometry
 from spslam.pixeldb import PixelDB
 from spslam.selection import covisibility, select_frames, select_keyframes
 from spslam.timing import Timers
@@ -112,6 +113,10 @@ class SpSlam:
                                        device=self.device)
         self.keyframes: list[int] = []
         self.skipped: list[int] = []  # frames without valid depth
+        self.recovered: list[int] = []  # frames re-tracked from odometry (tracking.recover_ratio)
+        self.reference: dict | None = None  # the odometry reference frame (spslam.odometry)
+        if self._uses_odometry():
+            require_open3d()
         self.stats: list[FrameStats] = []
         self.timers = Timers()  # wall time per section of the loop (spslam.timing)
 
@@ -138,6 +143,7 @@ class SpSlam:
         t0 = time.perf_counter()
         pose, loss, iters, start = self._track(k, rgb, depth, gt_pose)
         track_ms = (time.perf_counter() - t0) * 1e3
+        self._keep_reference(k, rgb, depth)
         with self.timers.section("health"):
             health = self._health(depth, pose, loss, start, dfrac)
         self.poses = torch.cat([self.poses, pose[None].to(self.poses)])
@@ -221,13 +227,59 @@ class SpSlam:
             return pose, float("nan"), 0, None
         if k == 0:
             return torch.tensor(IDENTITY7, device=self.device), float("nan"), 0, None
-        init, iters, predicted = self.poses[k - 1], max(tc.iters, tc.iters_no_velocity), False
+        slow = max(tc.iters, tc.iters_no_velocity)
+        init, iters, predicted = self.poses[k - 1], slow, False
         if tc.const_velocity and k >= 2:
             init, iters = constant_velocity(self.poses[k - 2], self.poses[k - 1]), tc.iters
             predicted = True
-        res = track_frame(self.field, rgb.float() / 255.0, depth, self.K, init, self.cfg, self.gen,
+        start = init
+        if tc.odometry == "always" or (tc.odometry == "first" and not predicted):
+            start = self._odometry_start(rgb, depth, init)
+        frgb = rgb.float() / 255.0
+        res = track_frame(self.field, frgb, depth, self.K, start, self.cfg, self.gen,
                           iters=iters, timers=self.timers)
-        return res.pose, res.loss, len(res.losses), init if predicted else None
+        n_iters = len(res.losses)
+        if tc.recover_ratio > 0 and start is init:
+            hc = self.cfg.health
+            ratio = loss_ratio(res.loss, [s.track_loss for s in self.stats], hc.loss_window,
+                               hc.loss_min_history)
+            if ratio > tc.recover_ratio:
+                alt = self._odometry_start(rgb, depth, init)
+                if alt is not init:
+                    again = track_frame(self.field, frgb, depth, self.K, alt, self.cfg,
+                                        self.gen, iters=slow, timers=self.timers)
+                    n_iters += len(again.losses)
+                    self.recovered.append(k)
+                    if again.loss < res.loss:
+                        res = again
+        return res.pose, res.loss, n_iters, init if predicted else None
+
+    def _uses_odometry(self) -> bool:
+        tc = self.cfg.tracking
+        return tc.odometry != "none" or tc.recover_ratio > 0
+
+    def _keep_reference(self, k: int, rgb: Tensor, depth: Tensor) -> None:
+        """Keep frame k's images as the next frame's odometry reference (when odometry is on)."""
+        if self._uses_odometry():
+            self.reference = {"frame": k, "rgb": rgb.detach().cpu().clone(),
+                              "depth": depth.detach().cpu().clone()}
+
+    def _odometry_start(self, rgb: Tensor, depth: Tensor, init: Tensor) -> Tensor:
+        """The tracking start from RGB-D odometry against the last tracked frame with depth,
+        with ``init`` as its guess; ``init`` itself (the same object) where odometry fails."""
+        ref = self.reference
+        if ref is None:
+            return init
+        with self.timers.section("odometry"):
+            v = self.cfg.volume
+            prev = pose7_to_matrix(self.poses[ref["frame"]].detach().double().cpu())
+            guess = torch.linalg.inv(prev) @ pose7_to_matrix(init.detach().double().cpu())
+            T = rgbd_odometry(ref["rgb"], ref["depth"], rgb, depth, self.K, guess.numpy(),
+                              v.min_depth, v.max_depth)
+        if T is None:
+            return init
+        pose = matrix_to_pose7(prev @ torch.from_numpy(T))
+        return pose.to(init)
 
     def _add_covis_points(self, k: int) -> None:
         s = self.cfg.mapping.covis_samples
@@ -282,6 +334,8 @@ class SpSlam:
             "covis_valid": self.covis_valid.cpu().clone(),
             "keyframes": list(self.keyframes),
             "skipped": list(self.skipped),
+            "recovered": list(self.recovered),
+            "reference": None if self.reference is None else dict(self.reference),
             "rng": self.gen.get_state(),
             "stats": [vars(s).copy() for s in self.stats],
             "timers": self.timers.state_dict(),
@@ -295,6 +349,8 @@ class SpSlam:
         self.covis_valid = state["covis_valid"].to(self.device)
         self.keyframes = list(state["keyframes"])
         self.skipped = list(state.get("skipped", []))
+        self.recovered = list(state.get("recovered", []))
+        self.reference = state.get("reference")
         self.gen.set_state(state["rng"])
         self.stats = [FrameStats(**s) for s in state["stats"]]
         self.timers.load_state_dict(state.get("timers", {}))

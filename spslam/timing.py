@@ -14,7 +14,7 @@ import time
 
 __all__ = ["Timers", "NULL_TIMERS", "SECTIONS"]
 
-SECTIONS = ("encode", "pixeldb", "track_forward", "track_backward", "track_optimiser",
+SECTIONS = ("encode", "pixeldb", "odometry", "track_forward", "track_backward", "track_optimiser",
             "map_sample", "map_forward", "map_backward", "map_optimiser", "selection",
             "health", "checkpoint_io")
 """The sections the loop records, in the order reports list them."""

@@ -37,6 +37,8 @@ tracking:
   lr_rot: 0.001
   lr_trans: 0.002
   resample: false          # one pixel batch per frame (the paper redraws each iteration)
+  odometry: first          # frame 1 starts from RGB-D odometry (the paper: none)
+  recover_ratio: 3.0       # re-track loss spikes from odometry (the paper: 0, off)
 pixeldb:
   per_frame: 15000
 mapping:

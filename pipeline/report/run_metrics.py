@@ -21,7 +21,8 @@ DEFINITIONS = {
     "tracking_fps": "frames / total tracking time (sum of per-frame tracking ms)",
     "average_fps": "frames / wall time of the slam stage (tracking, mapping, I/O, everything)",
     "model_mb": "parameters of the saved model (voxel embeddings + tri-plane features + "
-                "decoders) x 4 bytes (float32) / 1e6",
+                "decoders) x 4 bytes (float32) / 1e6; model_volume_mb, model_triplane_mb and "
+                "model_decoders_mb are its parts",
     "peak_rss_mb": "peak resident memory of the process that ran the stage, MiB (cumulative "
                    "when stages share one process)",
 }
@@ -93,5 +94,10 @@ def model_size(model) -> dict:
     :class:`spslam.field.SceneField` loaded from the saved state dict): its parameters are the
     voxel embeddings, the tri-plane features and the decoder weights; index buffers (voxel keys,
     fusion weights, plane origin, RNG state) are not counted."""
-    n = sum(int(p.numel()) for p in model.parameters())
-    return {"model_params": n, "model_mb": round(4 * n / 1e6, 3)}
+    parts = {"volume": 0, "triplane": 0, "decoders": 0}
+    for name, p in model.named_parameters():
+        top = name.split(".", 1)[0]
+        parts[top if top in ("volume", "triplane") else "decoders"] += int(p.numel())
+    n = sum(parts.values())
+    return {"model_params": n, "model_mb": round(4 * n / 1e6, 3),
+            **{f"model_{k}_mb": round(4 * v / 1e6, 3) for k, v in parts.items()}}

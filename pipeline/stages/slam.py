@@ -36,6 +36,7 @@ from pipeline.workspace import ARTIFACTS, Workspace
 from spslam.config import Config, to_dict
 from spslam.encoder import SHIPPED_WEIGHTS, EncoderWeightsError
 from spslam.hashing import sha256_file
+from spslam.odometry import OdometryUnavailable
 from spslam.slam import SpSlam
 
 SLAM_SECTIONS = ("seed", "device", "volume", "encoder", "triplane", "decoder", "render", "loss",
@@ -69,6 +70,8 @@ def _new_slam(reader: ScanReader, cfg: Config) -> SpSlam:
         return SpSlam(cfg, K, reader.info.width, reader.info.height)
     except EncoderWeightsError as e:
         raise InputError(e.path, e.problem) from None
+    except OdometryUnavailable as e:
+        raise StageError(f"slam: {e}") from None
 
 
 def _resume(reader: ScanReader, cfg: Config, ckpt_dir: Path, log: Callable
@@ -148,6 +151,7 @@ def _summary(slam: SpSlam) -> dict:
     return {
         "frames": len(st),
         "frames_no_depth": len(slam.skipped),
+        "frames_recovered": len(slam.recovered),
         "voxels": slam.field.volume.num_voxels,
         **model_size(slam.field),
         "pixeldb_mb": round(slam.pixeldb.nbytes / 1e6, 3),

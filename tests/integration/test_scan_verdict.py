@@ -9,6 +9,7 @@ stage summary, eval's metrics and its report.
 
 import copy
 import csv
+import dataclasses
 import json
 import warnings
 
@@ -59,9 +60,13 @@ def prefix(tmp_path_factory):
     return frames, K, cfg, slam.state_dict()
 
 
-def _go_on(prefix, seq: list) -> SpSlam:
-    """The loop resumed from the prefix state, run over ``seq[A:]``."""
+def _go_on(prefix, seq: list, recover: bool = True) -> SpSlam:
+    """The loop resumed from the prefix state, run over ``seq[A:]`` (``recover``: with the
+    default tracking.recover_ratio, else 0)."""
     _, K, cfg, state = prefix
+    if not recover:
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking,
+                                                                    recover_ratio=0.0))
     slam = _slam(cfg, K)
     slam.load_state_dict(copy.deepcopy(state))
     for rgb, depth, gt in seq[A:]:
@@ -85,13 +90,32 @@ def test_clean_sequence_is_ok(prefix):
     assert all(np.isfinite(s.loss_ratio) for s in st[6:])
 
 
-def test_swapped_frame_is_flagged(prefix):
+def _swapped(prefix) -> list:
     """Frame A exchanged with frame N - 3, seven frames later along the path."""
     seq = list(prefix[0])
     seq[A], seq[N - 3] = seq[N - 3], seq[A]
-    slam = _go_on(prefix, seq)
+    return seq
+
+
+def test_swapped_frame_is_flagged(prefix):
+    """Without recovery the swapped frame's tracked loss spikes."""
+    slam = _go_on(prefix, _swapped(prefix), recover=False)
     flags, v = _flags(slam), slam.verdict()
     assert min(flags) == A and "loss_spike" in flags[A], flags
+    assert v.verdict in ("suspect", "failed") and v.flagged_frames[0] == A, v.reason
+    assert slam.recovered == []
+
+
+def test_swapped_frame_is_recovered_and_still_flagged(prefix):
+    """With recovery (the default) the loss spike sends frame A back to tracking from the
+    odometry start; its result has the lower loss, and the frame is still flagged (its pose
+    jumped from the velocity prediction), so the verdict still points at it."""
+    paper = _go_on(prefix, _swapped(prefix), recover=False)
+    slam = _go_on(prefix, _swapped(prefix))
+    assert A in slam.recovered
+    assert slam.stats[A].track_loss < paper.stats[A].track_loss
+    flags, v = _flags(slam), slam.verdict()
+    assert min(flags) == A and {"loss_spike", "pose_jump"} & set(flags[A]), flags
     assert v.verdict in ("suspect", "failed") and v.flagged_frames[0] == A, v.reason
 
 

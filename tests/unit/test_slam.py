@@ -103,12 +103,23 @@ def test_fusion_off_only_inserts(frames):
     assert not torch.equal(on.field.volume.weights, vol.weights)
 
 
-def test_state_dict_round_trip_continues_identically(frames):
+PAPER = ["tracking.odometry=none", "tracking.recover_ratio=0"]
+ODOMETRY = ["tracking.odometry=always", "tracking.recover_ratio=1.0"]
+
+
+@pytest.mark.parametrize("extra", [PAPER, ODOMETRY], ids=["paper", "odometry"])
+def test_state_dict_round_trip_continues_identically(frames, extra):
+    import io
+
     seq, K = frames
-    ref = _run(seq, K)
-    part = _run(seq, K, n=3)
-    state = part.state_dict()
-    cfg = load_recipe("synthetic", FAST)
+    ref = _run(seq, K, extra)
+    part = _run(seq, K, extra, n=3)
+    buf = io.BytesIO()
+    torch.save(part.state_dict(), buf)  # as a checkpoint stores it
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)
+    assert (state["reference"] is not None) == (extra is ODOMETRY)
+    cfg = load_recipe("synthetic", FAST + list(extra))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         resumed = SpSlam(cfg, K, 48, 36)
