@@ -14,15 +14,21 @@ the vertex colours of the ground-truth mesh agree.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from pipeline.synth.synth_mesh import (
+    box,
+    box_faces,
+    cylinder_mesh,
+    merge,
+    sphere_mesh,
+    vertex_normals,
+)
+
 ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT = 2.5, 2.0, 2.7
-GRID_STEP = 0.05
-"""Edge length (m) of the grids that planar faces are split into (vertex-colour resolution)."""
 WALL_GAP = 0.02
 """Gap (m) between furniture and the wall behind it (no coincident faces)."""
 NOISE_GRID = 32
@@ -63,122 +69,7 @@ class Scene:
     noise_grid: np.ndarray
 
 
-# ---------------------------------------------------------------- mesh primitives
-
-
-def _quad(origin, u, v, step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
-    """Rectangle ``origin + s u + t v`` (s, t in [0, 1]) as a grid of triangles with normal
-    u x v."""
-    origin, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
-    nu = max(1, int(np.ceil(np.linalg.norm(u) / step - 1e-9)))
-    nv = max(1, int(np.ceil(np.linalg.norm(v) / step - 1e-9)))
-    s, t = np.linspace(0.0, 1.0, nu + 1), np.linspace(0.0, 1.0, nv + 1)
-    verts = origin + s[:, None, None] * u + t[None, :, None] * v
-    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
-    a = (i * (nv + 1) + j).ravel()
-    b, d = a + nv + 1, a + 1
-    tris = np.concatenate([np.stack([a, b, b + 1], 1), np.stack([a, b + 1, d], 1)])
-    return verts.reshape(-1, 3), tris.astype(np.int32)
-
-
-def _merge(parts) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenate (vertices, triangles) pairs into one mesh."""
-    verts, tris, offset = [], [], 0
-    for v, t in parts:
-        verts.append(v)
-        tris.append(t + offset)
-        offset += len(v)
-    return np.concatenate(verts), np.concatenate(tris).astype(np.int32)
-
-
-def _box_faces(lo, hi, inward: bool = False, skip_bottom: bool = False):
-    """The six faces of the axis-aligned box [lo, hi], as a list of (vertices, triangles) pairs,
-    facing out (or in for the room). Order: -x, +x, -y, +y, -z, +z (minus skipped)."""
-    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    ext = hi - lo
-    faces = []
-    for k in range(3):
-        i, j = (k + 1) % 3, (k + 2) % 3
-        u, v = np.zeros(3), np.zeros(3)
-        u[i], v[j] = ext[i], ext[j]
-        for side in (0, 1):
-            if k == 2 and side == 0 and skip_bottom:
-                continue
-            origin = lo.copy()
-            if side:
-                origin[k] = hi[k]
-            outward_positive = bool(side) != inward  # u x v = +e_k
-            faces.append(_quad(origin, u, v) if outward_positive else _quad(origin, v, u))
-    return faces
-
-
-def _box(lo, hi, skip_bottom: bool = True):
-    return _merge(_box_faces(lo, hi, skip_bottom=skip_bottom))
-
-
-def _ring_bands(first: int, rings: int, per_ring: int) -> list[np.ndarray]:
-    """Two triangles per quad between consecutive vertex rings (``rings`` rings of ``per_ring``
-    vertices from index ``first``), in open3d's order and orientation."""
-    j = np.arange(per_ring)
-    j1 = (j + 1) % per_ring
-    bands = []
-    for i in range(rings - 1):
-        b1 = first + per_ring * i
-        b2 = b1 + per_ring
-        bands.append(np.stack([np.stack([b2 + j, b1 + j1, b1 + j], 1),
-                               np.stack([b2 + j, b2 + j1, b1 + j1], 1)], 1).reshape(-1, 3))
-    return bands
-
-
-def _caps(per_ring: int, last_ring: int) -> np.ndarray:
-    """Fans from the top pole (vertex 0) to the first ring and from the bottom pole (vertex 1)
-    to the ring starting at ``last_ring``, interleaved as open3d builds them."""
-    j = np.arange(per_ring)
-    j1 = (j + 1) % per_ring
-    caps = [np.stack([np.zeros_like(j), 2 + j, 2 + j1], 1),
-            np.stack([np.ones_like(j), last_ring + j1, last_ring + j], 1)]
-    return np.stack(caps, 1).reshape(-1, 3)
-
-
-def cylinder_mesh(
-    radius: float, height: float, resolution: int, split: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Closed cylinder about the z axis, centred at the origin: the same vertices (bit for bit)
-    and triangles as open3d's ``TriangleMesh.create_cylinder``, without open3d."""
-    step, z_step = 2.0 * math.pi / resolution, height / split
-    verts = [(0.0, 0.0, height * 0.5), (0.0, 0.0, -height * 0.5)]
-    for i in range(split + 1):
-        z = height * 0.5 - z_step * i
-        verts += [
-            (math.cos(step * j) * radius, math.sin(step * j) * radius, z) for j in range(resolution)
-        ]
-    tris = np.concatenate(
-        [_caps(resolution, 2 + resolution * split)] + _ring_bands(2, split + 1, resolution)
-    )
-    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
-
-
-def sphere_mesh(radius: float, resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """UV sphere centred at the origin: the same vertices (bit for bit) and triangles as
-    open3d's ``TriangleMesh.create_sphere``, without open3d."""
-    step = math.pi / resolution
-    verts = [(0.0, 0.0, radius), (0.0, 0.0, -radius)]
-    for i in range(1, resolution):
-        a = step * i
-        verts += [
-            (
-                math.sin(a) * math.cos(step * j) * radius,
-                math.sin(a) * math.sin(step * j) * radius,
-                math.cos(a) * radius,
-            )
-            for j in range(2 * resolution)
-        ]
-    per_ring = 2 * resolution
-    tris = np.concatenate(
-        [_caps(per_ring, 2 + per_ring * (resolution - 2))]
-        + _ring_bands(2, resolution - 1, per_ring)
-    )
-    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
+# ---------------------------------------------------------------- placed primitives
 
 
 def _cylinder(base_xy, z0: float, radius: float, height: float):
@@ -296,7 +187,7 @@ def _room(rng: np.random.Generator) -> list[SceneObject]:
     lo, hi = (-ROOM_HALF_X, -ROOM_HALF_Y, 0.0), (ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT)
     names = ("wall_-x", "wall_+x", "wall_-y", "wall_+y", "floor", "ceiling")
     out = []
-    for name, (v, t) in zip(names, _box_faces(lo, hi, inward=True), strict=True):
+    for name, (v, t) in zip(names, box_faces(lo, hi, inward=True), strict=True):
         if name == "floor":
             wood = _colour(rng, (0.4, 0.6), (0.45, 0.65))
             tex = _texture(rng, "stripes", wood, wood * 0.6, 0.18)  # planks
@@ -320,15 +211,15 @@ def _sofa(rng, wall):
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
     h = length / 2
     parts = [
-        _box(*_wall_box(wall, a - h, a + h, 0.0, 0.85, 0.0, 0.42)),
-        _box(*_wall_box(wall, a - h, a + h, 0.0, 0.22, 0.42, 0.85)),
-        _box(*_wall_box(wall, a - h, a - h + 0.18, 0.22, 0.85, 0.42, 0.62)),
-        _box(*_wall_box(wall, a + h - 0.18, a + h, 0.22, 0.85, 0.42, 0.62)),
+        box(*_wall_box(wall, a - h, a + h, 0.0, 0.85, 0.0, 0.42)),
+        box(*_wall_box(wall, a - h, a + h, 0.0, 0.22, 0.42, 0.85)),
+        box(*_wall_box(wall, a - h, a - h + 0.18, 0.22, 0.85, 0.42, 0.62)),
+        box(*_wall_box(wall, a + h - 0.18, a + h, 0.22, 0.85, 0.42, 0.62)),
     ]
     cushion = _sphere((*_wall_point(wall, a + 0.3 * h, 0.4), 0.58), 0.14)
-    painting = _box(*_wall_box(wall, a - 0.5, a + 0.5, -WALL_GAP, 0.0, 1.3, 1.95))
+    painting = box(*_wall_box(wall, a - 0.5, a + 0.5, -WALL_GAP, 0.0, 1.3, 1.95))
     return [
-        _obj(rng, "sofa", _merge(parts)),
+        _obj(rng, "sofa", merge(parts)),
         _obj(rng, "cushion", cushion),
         _obj(rng, "painting", painting, kind="checker"),
     ]
@@ -340,19 +231,19 @@ def _shelf(rng, wall):
     a0, a1 = a - width / 2, a + width / 2
     levels = np.linspace(0.0, height - 0.03, 5)
     parts = [
-        _box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
-        _box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
-        _box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height)),
+        box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
+        box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
+        box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height)),
     ]
     parts += [
-        _box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels
+        box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels
     ]
-    out = [_obj(rng, "shelf", _merge(parts))]
+    out = [_obj(rng, "shelf", merge(parts))]
     for level, z in enumerate(levels[:-1]):
         x = a0 + 0.05 + rng.uniform(0.0, 0.1)
         while x < a1 - 0.2:
             w, bh, bd = rng.uniform(0.04, 0.12), rng.uniform(0.15, 0.3), rng.uniform(0.18, 0.28)
-            book = _box(*_wall_box(wall, x, x + w, 0.03, 0.03 + bd, z + 0.03, z + 0.03 + bh))
+            book = box(*_wall_box(wall, x, x + w, 0.03, 0.03 + bd, z + 0.03, z + 0.03 + bh))
             out.append(_obj(rng, f"book_{level}", book, kind="stripes"))
             x += w + rng.uniform(0.0, 0.15)
     return out
@@ -362,14 +253,14 @@ def _table(rng, wall):
     length, depth = rng.uniform(1.2, 1.6), 0.8
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
     a0, a1 = a - length / 2, a + length / 2
-    parts = [_box(*_wall_box(wall, a0, a1, 0.0, depth, 0.72, 0.76), skip_bottom=False)]
+    parts = [box(*_wall_box(wall, a0, a1, 0.0, depth, 0.72, 0.76), skip_bottom=False)]
     for la in (a0 + 0.05, a1 - 0.1):
         for ld in (0.05, depth - 0.1):
-            parts.append(_box(*_wall_box(wall, la, la + 0.05, ld, ld + 0.05, 0.0, 0.72)))
+            parts.append(box(*_wall_box(wall, la, la + 0.05, ld, ld + 0.05, 0.0, 0.72)))
     vase_xy = _wall_point(wall, a + rng.uniform(-0.3, 0.3) * length, 0.3)
     ball_xy = _wall_point(wall, a - 0.3 * length, 0.45)
     return [
-        _obj(rng, "table", _merge(parts)),
+        _obj(rng, "table", merge(parts)),
         _obj(rng, "vase", _cylinder(vase_xy, 0.76, 0.07, 0.25)),
         _obj(rng, "table_ball", _sphere((*ball_xy, 0.76 + 0.1), 0.1)),
     ]
@@ -378,8 +269,8 @@ def _table(rng, wall):
 def _cabinet(rng, wall):
     length, height = rng.uniform(0.9, 1.2), rng.uniform(0.8, 1.0)
     a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
-    body = _box(*_wall_box(wall, a - length / 2, a + length / 2, 0.0, 0.45, 0.0, height))
-    painting = _box(
+    body = box(*_wall_box(wall, a - length / 2, a + length / 2, 0.0, 0.45, 0.0, height))
+    painting = box(
         *_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4, height + 1.0)
     )
     lamp_xy = _wall_point(wall, a + 0.25 * length, 0.2)
@@ -411,12 +302,12 @@ def _corner_items(rng) -> list[SceneObject]:
         _obj(
             rng,
             "crate",
-            _box(c[3] + np.array([-0.25, -0.2, 0.0]), c[3] + np.array([0.25, 0.2, 0.45])),
+            box(c[3] + np.array([-0.25, -0.2, 0.0]), c[3] + np.array([0.25, 0.2, 0.45])),
         ),
         _obj(
             rng,
             "crate",
-            _box(c[3] + np.array([-0.18, -0.15, 0.45]), c[3] + np.array([0.18, 0.15, 0.75])),
+            box(c[3] + np.array([-0.18, -0.15, 0.45]), c[3] + np.array([0.18, 0.15, 0.75])),
         ),
     ]
 
@@ -425,16 +316,16 @@ def _centre_items(rng) -> list[SceneObject]:
     """A low coffee table near the middle (the camera passes above it) and a ball on the floor."""
     cx, cy = rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15)
     lo, hi = np.array([cx - 0.45, cy - 0.28]), np.array([cx + 0.45, cy + 0.28])
-    parts = [_box((lo[0], lo[1], 0.38), (hi[0], hi[1], 0.42), skip_bottom=False)]
+    parts = [box((lo[0], lo[1], 0.38), (hi[0], hi[1], 0.42), skip_bottom=False)]
     for x in (lo[0] + 0.03, hi[0] - 0.07):
         for y in (lo[1] + 0.03, hi[1] - 0.07):
-            parts.append(_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
+            parts.append(box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
     ball_xy = (
         rng.choice([-1, 1]) * rng.uniform(0.9, 1.2),
         rng.choice([-1, 1]) * rng.uniform(0.55, 0.7),
     )
     return [
-        _obj(rng, "coffee_table", _merge(parts)),
+        _obj(rng, "coffee_table", merge(parts)),
         _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15),
     ]
 
@@ -451,17 +342,6 @@ def build_scene(seed: int) -> Scene:
     return Scene(tuple(objects), grid)
 
 
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Unit vertex normals (V, 3): the sum of the (area-weighted) normals of the triangles at each
-    vertex, accumulated in triangle order, as open3d's ``compute_vertex_normals`` does."""
-    v0, v1, v2 = (vertices[triangles[:, k]] for k in range(3))
-    face = np.cross(v1 - v0, v2 - v0)
-    acc = np.zeros_like(vertices)
-    np.add.at(acc, triangles.reshape(-1), np.repeat(face, 3, axis=0))
-    norm = np.sqrt((acc * acc).sum(axis=1, keepdims=True))
-    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
-
-
 def scene_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The whole scene as one mesh in world coordinates: vertices (V, 3), triangles (T, 3) int32,
     unit vertex normals (V, 3) and vertex colours (V, 3) in [0, 1] computed by
@@ -471,7 +351,7 @@ def scene_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
         surface_colour(scene, k, o.vertices, n)
         for k, (o, n) in enumerate(zip(scene.objects, normals, strict=True))
     ]
-    verts, tris = _merge([(o.vertices, o.triangles) for o in scene.objects])
+    verts, tris = merge([(o.vertices, o.triangles) for o in scene.objects])
     return verts, tris, np.concatenate(normals), np.concatenate(colours)
 
 
