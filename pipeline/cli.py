@@ -80,19 +80,25 @@ def cli(debug: bool) -> None:
 @click.option("--noise/--clean", default=False, show_default=True,
               help="Kinect-like depth and colour noise.")
 @click.option("--seed", default=0, show_default=True)
+@click.option("--family", type=click.Choice(["default", "wide"]), default="default",
+              show_default=True,
+              help="Scene family: default (one room and path kind, what the tests and the tuned "
+                   "settings know) or wide (room, furniture, textures, lighting, exposure, camera "
+                   "speed and path kind drawn per seed; recorded in synth.json).")
 @click.option("--raycaster", type=click.Choice(["auto", "open3d", "torch"]), default="auto",
               show_default=True, help="Ray caster: open3d (CPU), torch (any device), auto: open3d "
                                       "on the CPU when installed, else torch.")
 @click.option("--device", default="cpu", show_default=True,
               help="Device of the torch ray caster (cpu, cuda, cuda:N).")
-def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: int, raycaster: str,
-          device: str) -> None:
+def synth(out: Path, frames: int, width: int, height: int, noise: bool, seed: int, family: str,
+          raycaster: str, device: str) -> None:
     """Generate a synthetic indoor RGB-D scene in TUM layout at OUT."""
     from pipeline.progress import progress_bar
     from pipeline.synth.synth import SynthOptions, generate
 
     try:
-        opts = SynthOptions(frames=frames, width=width, height=height, seed=seed, noise=noise)
+        opts = SynthOptions(frames=frames, width=width, height=height, seed=seed, noise=noise,
+                            family=family)
     except ValueError as e:
         raise click.BadParameter(str(e)) from None
     with progress_bar(frames, "synth", "frame") as bar:

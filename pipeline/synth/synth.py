@@ -2,7 +2,10 @@
 
 A seeded room (:mod:`pipeline.synth.synth_scene`) is ray cast
 (:mod:`pipeline.synth.synth_raycast`: open3d on the CPU, or torch on any device where open3d is
-missing) from a smooth hand-held camera path (:mod:`pipeline.synth.synth_path`).
+missing) from a smooth hand-held camera path (:mod:`pipeline.synth.synth_path`). Two families of
+scenes: ``default``, one room and one kind of path (what the tests and the tuned settings know),
+and ``wide`` (:mod:`pipeline.synth.synth_wide`): rooms, furniture, textures, lighting, exposure,
+camera speeds and path kinds drawn per seed, its draws recorded in ``synth.json``.
 Conventions, shared with the rest of the project:
 
 - poses are camera-to-world 4x4 in the OpenCV camera frame (x right, y down, z forward); the world
@@ -15,11 +18,13 @@ Conventions, shared with the rest of the project:
 Output of :func:`generate` (timestamps ``1000 + i / fps`` with 6 decimals, the same in every file)::
 
     rgb/<t>.png  depth/<t>.png  rgb.txt  depth.txt  groundtruth.txt  intrinsics.json
-    mesh.ply (ground-truth mesh, world frame, vertex colours)  synth.json (options, seed, version)
+    mesh.ply (ground-truth mesh, world frame, vertex colours)  synth.json (options, seed, version;
+    for the wide family also what the seed drew: ``scene``, ``path`` and ``exposure``)
 
 The clean mode writes the exact render (depth rounded to the PNG grid only). ``noise=True`` adds a
 Kinect-like model: depth-dependent Gaussian noise, disparity quantisation, dropouts at grazing
-angles, at depth edges and in random holes, colour noise and a slow exposure drift.
+angles, at depth edges and in random holes, colour noise and a slow exposure drift (the wide
+family's exposure changes over time in both modes).
 """
 
 from __future__ import annotations
@@ -36,13 +41,17 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import InputError
-from pipeline.synth.synth_path import camera_poses
-from pipeline.synth.synth_path import path_steps as path_steps  # re-exported: the tests use it
+from pipeline.synth.synth_path import CameraPath, camera_path
+from pipeline.synth.synth_path import camera_poses as camera_poses  # re-exported: the tests use it
+from pipeline.synth.synth_path import path_steps as path_steps
 from pipeline.synth.synth_raycast import make_caster
 from pipeline.synth.synth_scene import Scene, build_scene, scene_mesh, surface_colour, write_ply
+from pipeline.synth.synth_wide import build_wide_scene, exposure, exposure_gain
 
 VERSION = 1
 DEPTH_SCALE = 5000
+FAMILIES = ("default", "wide")
+"""The scene families (:class:`SynthOptions.family`)."""
 _KINECT_DISPARITY = 0.075 * 580.0 * 8.0
 """Baseline (m) x focal length (px) x 1/8-pixel disparity steps of a Kinect-like sensor."""
 
@@ -59,6 +68,8 @@ class SynthOptions:
     noise: bool = False
     """Kinect-like depth and colour noise (seeded)."""
     fps: float = 30.0
+    family: str = "default"
+    """Which family of scenes the seed draws from (:data:`FAMILIES`)."""
 
     def __post_init__(self):
         if (
@@ -67,6 +78,7 @@ class SynthOptions:
             or self.height < 8
             or self.seed < 0
             or not self.fps > 0
+            or self.family not in FAMILIES
         ):
             raise ValueError(f"invalid synth options: {self}")
 
@@ -239,18 +251,25 @@ def _write_lists(root: Path, stamps: list[str], pose_lines: list[str]) -> None:
     (root / "groundtruth.txt").write_text("\n".join(head + pose_lines) + "\n")
 
 
-def _write_meta(root: Path, opts: SynthOptions, intr: dict, scene: Scene, caster: str) -> None:
+def _write_meta(
+    root: Path, opts: SynthOptions, intr: dict, scene: Scene, caster: str, path: CameraPath
+) -> None:
     (root / "intrinsics.json").write_text(json.dumps(intr, indent=2) + "\n")
+    options = asdict(opts)
+    if opts.family == "default":
+        del options["family"]  # the default family's files stay as they were before families
     meta = {
         "generator": "pipeline.synth",
         "version": VERSION,
         "seed": opts.seed,
-        "options": asdict(opts),
+        "options": options,
         "depth_scale": DEPTH_SCALE,
         "world_frame": "z up, metres; poses camera-to-world, OpenCV camera",
         "objects": [o.name for o in scene.objects],
         "raycaster": caster,
     }
+    if opts.family == "wide":
+        meta.update(scene=scene.info, path=path.info, exposure=exposure(opts.seed))
     (root / "synth.json").write_text(json.dumps(meta, indent=2) + "\n")
     write_ply(root / "mesh.ply", *scene_mesh(scene))
 
@@ -260,7 +279,8 @@ def _write_frames(
 ) -> None:
     rays = pixel_rays(intrinsics_for(opts.width, opts.height))
     times = np.arange(opts.frames) / opts.fps
-    gains = exposure_gains(opts.seed, times)
+    wide = opts.family == "wide"
+    gains = exposure_gain(exposure(opts.seed), times) if wide else exposure_gains(opts.seed, times)
     (root / "rgb").mkdir()
     (root / "depth").mkdir()
     for i, (stamp, pose) in enumerate(zip(stamps, poses, strict=True)):
@@ -268,6 +288,8 @@ def _write_frames(
         if opts.noise:
             rng = np.random.default_rng([opts.seed, 3, i])
             depth, rgb = noisy_depth(depth, cos_inc, rng), noisy_rgb(rgb, gains[i], rng)
+        elif wide:
+            rgb = np.clip(rgb * gains[i], 0.0, 1.0)
         colour = np.round(rgb * 255.0).astype(np.uint8)
         cv2.imwrite(str(root / "rgb" / f"{stamp}.png"), cv2.cvtColor(colour, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(root / "depth" / f"{stamp}.png"), depth_to_png(depth))
@@ -298,15 +320,16 @@ def generate(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        scene = build_scene(opts.seed)
+        scene = build_wide_scene(opts.seed) if opts.family == "wide" else build_scene(opts.seed)
         rc = make_caster(scene, raycaster, device)
         stamps = timestamps(opts.frames, opts.fps)
-        gt = camera_poses(opts.seed, np.arange(opts.frames) / opts.fps, rc)
+        path = camera_path(opts.seed, rc, opts.family, scene)
+        gt = path.poses(np.arange(opts.frames) / opts.fps)
         lines = [pose_line(s, p) for s, p in zip(stamps, gt, strict=True)]
         poses = [parse_pose_line(line) for line in lines]  # render exactly what the file says
         intr = intrinsics_for(opts.width, opts.height)
         _write_lists(tmp, stamps, lines)
-        _write_meta(tmp, opts, intr, scene, rc.name)
+        _write_meta(tmp, opts, intr, scene, rc.name, path)
         _write_frames(tmp, opts, scene, rc, poses, stamps, progress)
         if out.exists():
             out.rmdir()

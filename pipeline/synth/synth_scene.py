@@ -89,8 +89,8 @@ class Scene:
     """The whole room. ``noise_grid`` is the (G, G, G) periodic value-noise lattice in [0, 1].
     Surfaces are lit by one directional light (unit ``light``, world frame) with a Lambert term:
     brightness ``ambient + diffuse * cos``. ``free`` (x0, x1, y0, y1) is the floor area that no
-    wall piece stands on (None: not recorded); ``info`` what a scene family drew, for the
-    metadata."""
+    wall piece stands on (None: not recorded), ``flat`` the indices of near-uniform objects and
+    ``info`` what a scene family drew, for the metadata."""
 
     objects: tuple[SceneObject, ...]
     noise_grid: np.ndarray
@@ -99,6 +99,7 @@ class Scene:
     ambient: float = 0.85
     diffuse: float = 0.15
     free: tuple[float, float, float, float] | None = None
+    flat: frozenset[int] = frozenset()
     info: dict = field(default_factory=dict)
 
 
@@ -231,7 +232,7 @@ def _place(rng, room: Room, spot: Spot, length: float) -> tuple[float, float]:
         return length, rng.uniform(-1, 1) * max(0.0, half - 0.75 - length / 2)
     lo, hi = spot.span
     length = min(length * spot.scale, hi - lo)
-    return length, rng.uniform(lo + length / 2, hi - length / 2)
+    return length, lo + length / 2 + rng.uniform(0.0, max(0.0, hi - lo - length))
 
 
 def room_surfaces(rng: np.random.Generator, room: Room) -> list[SceneObject]:
