@@ -45,8 +45,11 @@ bench-ingest:
 bench-slam:
 	$(BIN)/python bench/bench_slam.py
 
+# the clean and noisy generated cases on the held-out split's scenes (settings were not chosen
+# on them: bench/benchlib.py SPLITS), and the real recordings when present
+BENCH_SPLIT ?= report
 bench-pipeline:
-	$(BIN)/python bench/bench_pipeline.py
+	$(BIN)/python bench/bench_pipeline.py --split $(BENCH_SPLIT)
 
 bench-priors:
 	PYTHONPATH=. $(BIN)/python bench/bench_priors.py

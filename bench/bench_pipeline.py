@@ -6,12 +6,19 @@ version has) in a fresh workspace, with the scene's ground-truth mesh when there
 numbers are read back from the eval stage's ``metrics.json`` and the manifest, the same files a
 user gets. Results go to ``bench/results/<date>-<host>.json`` and a Markdown table beside it.
 
+The held-out protocol (``benchlib.SPLITS``): settings are chosen on the ``tune`` split (the
+default family's scene 0, run seeds 0-2) or ``tune-wide`` (wide-family scenes 10-12) and judged on
+``report`` (wide-family scenes 100-102, never used to choose settings). ``--split`` runs the
+clean and noisy cases once per scene of the split and states the split in the Markdown.
+
 Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by several times.
 
+    python bench/bench_pipeline.py --split report   # `make bench`: report split + real data
     python bench/bench_pipeline.py             # 300-frame 640x480 clean and noisy + 7-Scenes
     python bench/bench_pipeline.py --quick     # 60 frames at 320x240, minutes
     python bench/bench_pipeline.py --case clean --set tracking.iters=4
     python bench/bench_pipeline.py --case clean --seeds 0,1,2   # mean +- std over seeds
+    python bench/bench_pipeline.py --quick --split report --case clean --seeds 100  # one scene
 """
 
 from __future__ import annotations
@@ -34,7 +41,8 @@ from pipeline.runner import run_chain
 from pipeline.workspace import Workspace
 from spslam.traj_metrics import ate
 
-COLUMNS = [("case", "case"), ("seed", "seed"), ("frames", "frames"), ("ATE cm", "ate_rmse_cm"),
+COLUMNS = [("case", "case"), ("scene", "scene"), ("seed", "seed"), ("frames", "frames"),
+           ("ATE cm", "ate_rmse_cm"),
            ("ATE sd", "ate_rmse_cm_std"), ("slam ATE cm", "slam_ate_rmse_cm"),
            ("slam ATE sd", "slam_ate_rmse_cm_std"), ("F1 %", "f1"), ("F1 sd", "f1_std"),
            ("acc %", "accuracy"), ("comp %", "completion"), ("acc cm", "accuracy_cm"),

@@ -1,4 +1,5 @@
-"""What the benchmarks share: the cases, their command line and where the results go."""
+"""What the benchmarks share: the cases, the seed splits, their command line and where the results
+go."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import platform
 import re
 import shutil
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -19,6 +21,46 @@ from spslam.timing import SECTIONS
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
+
+
+@dataclass(frozen=True)
+class Split:
+    """A named set of generated scenes that the generated cases (clean, noisy) run on: each entry
+    is (scene seed, run seed): the scene ``synth --family FAMILY --seed <scene seed>``, the run
+    ``--set seed=<run seed>``. ``tuning``: whether settings may be chosen on it."""
+
+    name: str
+    family: str
+    runs: tuple[tuple[int, int], ...]
+    tuning: bool
+    about: str
+
+    @property
+    def scenes(self) -> set[tuple[str, int]]:
+        return {(self.family, scene) for scene, _ in self.runs}
+
+
+SPLITS = {s.name: s for s in (
+    Split("tune", "default", ((0, 0), (0, 1), (0, 2)), True,
+          "the default family's scene 0 with run seeds 0, 1, 2: what the settings so far were "
+          "chosen on (`--seeds 0,1,2`)"),
+    Split("tune-wide", "wide", ((10, 10), (11, 11), (12, 12)), True,
+          "wide-family scenes 10, 11, 12 (smooth, return and sweep paths): where settings may be "
+          "chosen on varied rooms and paths"),
+    Split("report", "wide", ((100, 100), (101, 101), (102, 102)), False,
+          "wide-family scenes 100, 101, 102 (return, sweep and smooth paths), never used to "
+          "choose settings: the numbers to report"),
+)}
+"""The held-out protocol: choose settings on the tuning splits, report on ``report``. Their
+scenes are disjoint (tests/unit/test_benchlib.py)."""
+
+
+def split_note(split: Split, runs: tuple[tuple[int, int], ...]) -> str:
+    """The results' statement of which split and scenes were run."""
+    scenes = ", ".join(f"{split.family} {scene} (run seed {seed})" for scene, seed in runs)
+    chosen = ("settings may be chosen on these scenes" if split.tuning
+              else "settings were not chosen on these scenes")
+    return f"Split `{split.name}`: {scenes}; {chosen} ({split.about}).\n\n"
 
 
 def cases(quick: bool) -> dict[str, dict]:
@@ -41,11 +83,17 @@ def source(name: str, case: dict, cache: Path) -> Path | None:
     """The case's recording: generated once into ``cache``; None when real data is absent."""
     if "source" in case:
         return case["source"] if case["source"].is_dir() else None
-    o = case["synth"]
-    path = cache / f"{name}-{o.frames}-{o.width}x{o.height}"
+    path = cache / scene_dir(name, case["synth"])
     if not path.exists():
-        generate(path, o)
+        generate(path, case["synth"])
     return path
+
+
+def scene_dir(name: str, o: SynthOptions) -> str:
+    """The cached scene's folder name: ``clean-300-640x480`` for the default family's scene 0
+    (the name it had before splits), ``clean-wide100-300-640x480`` for another."""
+    scene = "" if (o.family, o.seed) == ("default", 0) else f"-{o.family}{o.seed}"
+    return f"{name}{scene}-{o.frames}-{o.width}x{o.height}"
 
 
 def ingested(name: str, case: dict, sets: list[str], cache: Path, work: Path):
@@ -95,6 +143,8 @@ def summarise(name: str, runs: list[dict]) -> dict:
     (``<key>`` the mean, ``<key>_std`` the spread); skipped runs are left out."""
     done = [r for r in runs if "skipped" not in r]
     out: dict = {"case": f"{name} (mean of {len(done)})", "seeds": [r.get("seed") for r in done]}
+    if any("scene" in r for r in done):
+        out["scenes"] = [r.get("scene") for r in done]
     if not done:
         return {**out, "skipped": "no run"}
     for key, value in done[0].items():
@@ -109,10 +159,12 @@ def summarise(name: str, runs: list[dict]) -> dict:
     return out
 
 
-def result_tag(quick: bool, cases: list[str], seeds: list[int], sets: list[str]) -> str:
+def result_tag(quick: bool, cases: list[str], seeds: list[int], sets: list[str],
+               split: str | None = None) -> str:
     """The results file's suffix: what was asked for, so runs with other options do not
-    overwrite each other (``-quick-clean-seeds0_1-mapping.lr.pose0.0005``)."""
+    overwrite each other (``-quick-report-clean-seeds0_1-mapping.lr.pose0.0005``)."""
     tag = "-quick" if quick else ""
+    tag += f"-{split}" if split else ""
     tag += "".join(f"-{n}" for n in cases)
     tag += f"-seeds{'_'.join(map(str, seeds))}" if seeds else ""
     tag += "".join("-" + re.sub(r"[^A-Za-z0-9._]+", "", s) for s in sets)
@@ -125,11 +177,7 @@ def result_file(base: Path, ext: str) -> Path:
     return base.with_name(base.name + ext)
 
 
-def bench_main(doc: str, benchmark: str, prefix: str,
-               run_case: Callable[[str, dict, list, Path, Path], dict],
-               table: Callable[[list[dict]], str]) -> int:
-    """Parse the shared options, run the chosen cases and write ``<prefix><date>-<host>.json``
-    and ``.md`` into the results folder."""
+def _parser(doc: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="60 frames at 320x240")
     ap.add_argument("--case", action="append", help="run only these cases (repeatable)")
@@ -139,20 +187,65 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     ap.add_argument("--seeds", type=_seed_list, default=None,
                     help="comma-separated seeds: every case runs once per seed (`--set seed=S`) "
                          "and a mean +- std row follows; a single run's ATE varies by about "
-                         "0.1 cm between seeds on the 300-frame scenes")
+                         "0.1 cm between seeds on the 300-frame scenes. With --split: only the "
+                         "split's runs with these run seeds")
+    ap.add_argument("--split", choices=list(SPLITS), default=None,
+                    help="run the generated cases on a split's scenes (one run each, a mean +- "
+                         "std row after them; real-data cases run once): "
+                         + "; ".join(f"{s.name}: {s.about}" for s in SPLITS.values()))
+    return ap
+
+
+def _split_runs(ap: argparse.ArgumentParser, args) -> tuple[Split | None, tuple]:
+    """The split asked for and its (scene seed, run seed) runs, narrowed by ``--seeds``."""
+    if args.split is None:
+        return None, ()
+    split = SPLITS[args.split]
+    if not args.seeds:
+        return split, split.runs
+    unknown = sorted(set(args.seeds) - {seed for _, seed in split.runs})
+    if unknown:
+        ap.error(f"--seeds {unknown} are not run seeds of split {split.name} "
+                 f"({[seed for _, seed in split.runs]})")
+    return split, tuple(r for r in split.runs if r[1] in args.seeds)
+
+
+def case_runs(case: dict, split: Split | None, runs: tuple,
+              seeds: list[int] | None) -> list[tuple[dict, int | None, str | None]]:
+    """(case, run seed or None, scene label or None) of every run of one case: a generated case
+    once per split run (its scene drawn from the split's family and scene seed), a real-data case
+    once under a split; without one, once per ``--seeds`` seed (or once)."""
+    if split is not None and "synth" in case:
+        return [({**case, "synth": replace(case["synth"], family=split.family, seed=scene)}, seed,
+                 f"{split.family}/{scene}") for scene, seed in runs]
+    if split is not None:
+        return [(case, None, None)]
+    each: list[int | None] = list(seeds) if seeds else [None]
+    return [(case, seed, None) for seed in each]
+
+
+def bench_main(doc: str, benchmark: str, prefix: str,
+               run_case: Callable[[str, dict, list, Path, Path], dict],
+               table: Callable[[list[dict]], str]) -> int:
+    """Parse the shared options, run the chosen cases and write ``<prefix><date>-<host>.json``
+    and ``.md`` into the results folder."""
+    ap = _parser(doc)
     args = ap.parse_args()
+    split, split_runs = _split_runs(ap, args)
     all_cases = cases(args.quick)
     names = args.case or list(all_cases)
     work = HERE / "work" / benchmark
     rows = []
     for name in names:
         runs = []
-        for seed in args.seeds or [None]:
+        for case, seed, scene in case_runs(all_cases[name], split, split_runs, args.seeds):
             sets = args.sets if seed is None else [*args.sets, f"seed={seed}"]
             into = work if seed is None else work / f"seed{seed}"  # --keep keeps every seed's
-            row = run_case(name, all_cases[name], sets, HERE / "cache", into)
+            row = run_case(name, case, sets, HERE / "cache", into)
             if seed is not None:
                 row["seed"] = seed
+            if scene is not None:
+                row["scene"] = scene
             runs.append(row)
             print(json.dumps(row), flush=True)
         rows += runs
@@ -162,13 +255,18 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     stamp = time.strftime("%Y-%m-%d")
-    tag = result_tag(args.quick, args.case or [], args.seeds or [], args.sets)
+    tag = result_tag(args.quick, args.case or [], args.seeds or [], args.sets, args.split)
     args.out.mkdir(parents=True, exist_ok=True)
     base = args.out / f"{prefix}{stamp}-{platform.node()}{tag}"
     report = {"benchmark": benchmark, "date": stamp, "host": platform.node(),
               "quick": args.quick, "results": rows}
+    text = table(rows)
+    if split is not None:
+        report["split"] = {"name": split.name, "family": split.family, "tuning": split.tuning,
+                           "runs": [list(r) for r in split_runs], "about": split.about}
+        text = split_note(split, split_runs) + text
     result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
-    result_file(base, ".md").write_text(table(rows))
-    print(table(rows))
+    result_file(base, ".md").write_text(text)
+    print(text)
     print(f"written to {base}.json / .md")
     return 0

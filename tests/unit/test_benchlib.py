@@ -1,4 +1,4 @@
-"""The benchmarks' shared helpers: per-seed summary, --seeds parser, results name."""
+"""The benchmarks' shared helpers: per-seed summary, --seeds parser, results name, seed splits."""
 
 import argparse
 import sys
@@ -8,7 +8,17 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
-from benchlib import _seed_list, result_file, result_tag, summarise
+from benchlib import (
+    SPLITS,
+    _seed_list,
+    case_runs,
+    cases,
+    result_file,
+    result_tag,
+    scene_dir,
+    split_note,
+    summarise,
+)
 
 
 def test_summarise_means_and_sample_std_over_seeds():
@@ -47,3 +57,38 @@ def test_result_tag_names_every_option():
     assert result_tag(True, ["clean"], [0, 1], []) == "-quick-clean-seeds0_1"
     assert (result_tag(False, ["clean", "noisy"], [], ["mapping.lr.pose=0.0005", "a.b=x/y"])
             == "-clean-noisy-mapping.lr.pose0.0005-a.bxy")
+    assert result_tag(True, ["clean"], [100], [], "report") == "-quick-report-clean-seeds100"
+
+
+def test_splits_are_disjoint_and_report_is_held_out():
+    names = list(SPLITS)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            assert not SPLITS[a].scenes & SPLITS[b].scenes, (a, b)
+    report = SPLITS["report"]
+    assert not report.tuning and report.family == "wide" and len(report.runs) >= 3
+    assert all(s.tuning for s in SPLITS.values() if s is not report)
+    # the tuning split is what the settings so far were chosen on: scene 0, run seeds 0-2
+    assert SPLITS["tune"].family == "default" and SPLITS["tune"].runs == ((0, 0), (0, 1), (0, 2))
+    for s in SPLITS.values():  # one row per run seed in a split's table
+        assert len({seed for _, seed in s.runs}) == len(s.runs)
+
+
+def test_case_runs_draw_a_splits_scenes_for_generated_cases_only():
+    all_cases = cases(quick=True)
+    report = SPLITS["report"]
+    runs = case_runs(all_cases["noisy"], report, report.runs, None)
+    assert [(c["synth"].family, c["synth"].seed, c["synth"].noise, seed, scene)
+            for c, seed, scene in runs] == [
+        ("wide", s, True, r, f"wide/{s}") for s, r in report.runs]
+    assert all(c["synth"].frames == 60 for c, _, _ in runs)  # --quick kept
+    real = case_runs(all_cases["tum-rpy"], report, report.runs, None)
+    assert real == [(all_cases["tum-rpy"], None, None)]  # real data once
+    plain = case_runs(all_cases["clean"], None, (), [0, 1])  # --seeds: run seeds, scene 0
+    assert [(c["synth"].seed, seed) for c, seed, _ in plain] == [(0, 0), (0, 1)]
+    assert case_runs(all_cases["clean"], None, (), None) == [(all_cases["clean"], None, None)]
+    assert scene_dir("clean", all_cases["clean"]["synth"]) == "clean-60-320x240"  # as before
+    assert scene_dir("noisy", runs[0][0]["synth"]) == "noisy-wide100-60-320x240"
+    note = split_note(report, report.runs[:1])
+    assert "Split `report`" in note and "wide 100 (run seed 100)" in note
+    assert "settings were not chosen on these scenes" in note
