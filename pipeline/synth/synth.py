@@ -46,7 +46,12 @@ from pipeline.synth.synth_path import camera_poses as camera_poses  # re-exporte
 from pipeline.synth.synth_path import path_steps as path_steps
 from pipeline.synth.synth_raycast import make_caster
 from pipeline.synth.synth_scene import Scene, build_scene, scene_mesh, surface_colour, write_ply
-from pipeline.synth.synth_wide import build_wide_scene, exposure, exposure_gain
+from pipeline.synth.synth_wide import (
+    MAX_FLAT_SURFACES,
+    build_wide_scene,
+    exposure,
+    exposure_gain,
+)
 
 VERSION = 1
 DEPTH_SCALE = 5000
@@ -297,6 +302,24 @@ def _write_frames(
             progress(i + 1, opts.frames)
 
 
+def scene_and_path(opts: SynthOptions, raycaster: str = "auto", device: str = "cpu"):
+    """The seed's scene, its ray caster and its camera path. A wide-family seed whose paths all
+    fail the view check (too much of some view near-uniform) gets fewer near-uniform room
+    surfaces (two, then one, then none), its geometry and every other draw unchanged."""
+    if opts.family != "wide":
+        scene = build_scene(opts.seed)
+        rc = make_caster(scene, raycaster, device)
+        return scene, rc, camera_path(opts.seed, rc)
+    scene = build_wide_scene(opts.seed)
+    rc = make_caster(scene, raycaster, device)  # the geometry is the same for every cap
+    for max_flat in range(MAX_FLAT_SURFACES - 1, -1, -1):
+        try:
+            return scene, rc, camera_path(opts.seed, rc, "wide", scene)
+        except RuntimeError:
+            scene = build_wide_scene(opts.seed, max_flat)
+    return scene, rc, camera_path(opts.seed, rc, "wide", scene)
+
+
 def generate(
     out: Path,
     opts: SynthOptions = SynthOptions(),
@@ -320,10 +343,8 @@ def generate(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        scene = build_wide_scene(opts.seed) if opts.family == "wide" else build_scene(opts.seed)
-        rc = make_caster(scene, raycaster, device)
+        scene, rc, path = scene_and_path(opts, raycaster, device)
         stamps = timestamps(opts.frames, opts.fps)
-        path = camera_path(opts.seed, rc, opts.family, scene)
         gt = path.poses(np.arange(opts.frames) / opts.fps)
         lines = [pose_line(s, p) for s, p in zip(stamps, gt, strict=True)]
         poses = [parse_pose_line(line) for line in lines]  # render exactly what the file says

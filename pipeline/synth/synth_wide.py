@@ -14,7 +14,9 @@ What a seed draws (each range is stated by the constants below and recorded, per
 - textures: every object's pattern period (0.05-1.5 m) and brightness-noise frequency (1-8
   cycles/m) redrawn, its contrast 0.35-1 (accent colour blended towards the base colour); some
   surfaces near-uniform (contrast and shade under 0.1): a wall with probability 0.3, the ceiling
-  0.5, the floor 0.2 (at most two of the room's six surfaces), a piece of furniture 0.15;
+  0.5, the floor 0.2 (at most two of the room's six surfaces; fewer where no camera path of the
+  seed passes the view check with two, :func:`pipeline.synth.synth.generate`), a piece of
+  furniture 0.15;
 - the light: direction (elevation 25-85 degrees), diffuse strength 0.05-0.4 and ambient level
   0.6-1.0;
 - exposure over time (clean and noisy modes): slow drift up to +-10 % per term and up to two
@@ -60,9 +62,10 @@ EXPOSURE_DRIFT, EXPOSURE_STEP = 0.1, 0.2
 """Largest amplitude of each of the two slow exposure terms, and of an auto-exposure step."""
 
 
-def build_wide_scene(seed: int) -> Scene:
-    """The seeded room of the wide family (the ranges are the module's). Same seed, same scene,
-    bit for bit; ``Scene.info`` says what was drawn."""
+def build_wide_scene(seed: int, max_flat: int = MAX_FLAT_SURFACES) -> Scene:
+    """The seeded room of the wide family (the ranges are the module's), with at most
+    ``max_flat`` near-uniform room surfaces (a lower cap changes those surfaces' textures only).
+    Same seed, same scene, bit for bit; ``Scene.info`` says what was drawn."""
     rng = np.random.default_rng([seed, 10])
     grid = rng.random((NOISE_GRID,) * 3)
     room = Room(*(float(rng.uniform(*r)) for r in (HALF_X, HALF_Y, HEIGHT)))
@@ -73,7 +76,7 @@ def build_wide_scene(seed: int) -> Scene:
     corners = rng.random(4) < 0.75
     coffee = bool(rng.random() < 0.7)
     objects += corner_items(rng, room, tuple(corners)) + centre_items(rng, room, coffee)
-    styled, flat, textures = _restyle(np.random.default_rng([seed, 13]), objects)
+    styled, flat, textures = _restyle(np.random.default_rng([seed, 13]), objects, max_flat)
     light, ambient, diffuse = _light(np.random.default_rng([seed, 14]))
     free = _free_area(room, plan)
     info = {
@@ -88,6 +91,7 @@ def build_wide_scene(seed: int) -> Scene:
         "coffee_table": coffee,
         "objects": len(styled),
         "near_uniform": sorted({styled[k].name for k in flat}),
+        "max_flat_surfaces": max_flat,
         "textures": textures,
         "light": {"direction": [round(c, 4) for c in light], "ambient": round(ambient, 3),
                   "diffuse": round(diffuse, 3)},
@@ -146,17 +150,18 @@ def _flat_chance(name: str) -> float:
 
 
 def _restyle(
-    rng: np.random.Generator, objects: list[SceneObject]
+    rng: np.random.Generator, objects: list[SceneObject], max_flat: int
 ) -> tuple[list[SceneObject], set[int], dict]:
-    """Every object's texture redrawn within the family's ranges: (objects, indices of the
-    near-uniform ones, a summary of the room surfaces' textures and the ranges drawn)."""
+    """Every object's texture redrawn within the family's ranges, at most ``max_flat`` room
+    surfaces near-uniform: (objects, indices of the near-uniform ones, a summary of the room
+    surfaces' textures and the ranges drawn)."""
     out, flat, surfaces = [], set(), {}
     room_flat = 0
     for k, obj in enumerate(objects):
         tex = obj.texture
         is_flat = rng.random() < _flat_chance(obj.name)
         if k < 6:  # the room's surfaces come first
-            is_flat = is_flat and room_flat < MAX_FLAT_SURFACES
+            is_flat = is_flat and room_flat < max_flat
             room_flat += int(is_flat)
         top = FLAT if is_flat else None
         contrast = rng.uniform(0.0, top) if top else rng.uniform(*CONTRAST)

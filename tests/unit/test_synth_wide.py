@@ -15,7 +15,6 @@ import pytest
 
 from pipeline.synth import synth, synth_path, synth_wide
 from pipeline.synth.synth import SynthOptions, generate
-from pipeline.synth.synth_path import camera_path
 from pipeline.synth.synth_raycast import Open3dCaster
 from pipeline.synth.synth_wide import build_wide_scene
 from tests.helpers import run_cli
@@ -60,12 +59,8 @@ def _frames(root: Path, kind: str) -> list[np.ndarray]:
 @pytest.fixture(scope="module")
 def paths():
     """The wide family's scene, caster and path of every seed in SEEDS."""
-    out = {}
-    for seed in SEEDS:
-        scene = build_wide_scene(seed)
-        rc = Open3dCaster(scene)
-        out[seed] = (scene, rc, camera_path(seed, rc, "wide", scene))
-    return out
+    return {seed: synth.scene_and_path(SynthOptions(seed=seed, family="wide"), "open3d")
+            for seed in SEEDS}
 
 
 def test_default_family_is_unchanged(tmp_path):
@@ -127,6 +122,16 @@ def test_wide_textures_and_light_vary_within_their_ranges():
         assert len(room_flat) <= synth_wide.MAX_FLAT_SURFACES
         flat_walls += sum(scene.objects[k].name.startswith("wall") for k in room_flat)
     assert flat_walls >= 2  # near-uniform walls occur
+
+
+def test_a_seed_without_a_valid_path_gets_fewer_near_uniform_surfaces():
+    seed = 38  # every path of its scene sees mostly near-uniform walls: two of them
+    scene, _, path = synth.scene_and_path(SynthOptions(seed=seed, family="wide"), "open3d")
+    first = build_wide_scene(seed)
+    assert len([k for k in first.flat if k < 6]) == 2
+    assert scene.info["max_flat_surfaces"] < 2 and path.info["kind"] == "sweep"
+    for a, b in zip(first.objects, scene.objects, strict=True):  # the same geometry
+        assert np.array_equal(a.vertices, b.vertices)
 
 
 def test_wide_scene_is_deterministic():
