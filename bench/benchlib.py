@@ -42,14 +42,14 @@ class Split:
 
 SPLITS = {s.name: s for s in (
     Split("tune", "default", ((0, 0), (0, 1), (0, 2)), True,
-          "the default family's scene 0 with run seeds 0, 1, 2: what the settings so far were "
-          "chosen on (`--seeds 0,1,2`)"),
+          "the default family's scene 0 with the run seeds the settings so far were chosen on, "
+          "`--seeds 0,1,2`"),
     Split("tune-wide", "wide", ((10, 10), (11, 11), (12, 12)), True,
-          "wide-family scenes 10, 11, 12 (smooth, return and sweep paths): where settings may be "
-          "chosen on varied rooms and paths"),
+          "wide-family scenes 10-12, return, sweep and smooth paths, for choosing settings on "
+          "varied rooms and paths"),
     Split("report", "wide", ((100, 100), (101, 101), (102, 102)), False,
-          "wide-family scenes 100, 101, 102 (return, sweep and smooth paths), never used to "
-          "choose settings: the numbers to report"),
+          "wide-family scenes 100-102, return, sweep and smooth paths, never used to choose "
+          "settings: the numbers to report"),
 )}
 """The held-out protocol: choose settings on the tuning splits, report on ``report``. Their
 scenes are disjoint (tests/unit/test_benchlib.py)."""
@@ -58,9 +58,9 @@ scenes are disjoint (tests/unit/test_benchlib.py)."""
 def split_note(split: Split, runs: tuple[tuple[int, int], ...]) -> str:
     """The results' statement of which split and scenes were run."""
     scenes = ", ".join(f"{split.family} {scene} (run seed {seed})" for scene, seed in runs)
-    chosen = ("settings may be chosen on these scenes" if split.tuning
-              else "settings were not chosen on these scenes")
-    return f"Split `{split.name}`: {scenes}; {chosen} ({split.about}).\n\n"
+    chosen = ("Settings may be chosen on these scenes." if split.tuning
+              else "Settings were not chosen on these scenes.")
+    return f"Split `{split.name}` ({split.about}): {scenes}. {chosen}\n\n"
 
 
 def cases(quick: bool) -> dict[str, dict]:

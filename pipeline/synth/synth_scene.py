@@ -395,11 +395,16 @@ def corner_items(rng, room: Room, keep=(True,) * 4) -> list[SceneObject]:
     return out
 
 
-def centre_items(rng, room: Room, coffee_table: bool = True) -> list[SceneObject]:
-    """A low coffee table near the middle (the camera passes above it) and a ball on the floor
-    (placed relative to the room's size)."""
+def centre_items(rng, room: Room, coffee_table: bool = True, area=None) -> list[SceneObject]:
+    """A low coffee table near the middle (the camera passes above it) and a ball on the floor.
+    ``area`` (x0, x1, y0, y1): the floor clear of wall pieces, whose middle they stand around
+    (None: the room's middle, spread as in the default room)."""
     fx, fy = room.half_x / ROOM_HALF_X, room.half_y / ROOM_HALF_Y
     cx, cy = rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15)
+    if area is not None:  # the ball at most 0.75 / 0.7 of the way to the area's edges
+        x0, x1, y0, y1 = area
+        fx, fy = (x1 - x0) / 2 / 1.6, (y1 - y0) / 2
+        cx, cy = cx + (x0 + x1) / 2, cy + (y0 + y1) / 2
     lo, hi = np.array([cx - 0.45, cy - 0.28]), np.array([cx + 0.45, cy + 0.28])
     parts = [box((lo[0], lo[1], 0.38), (hi[0], hi[1], 0.42), skip_bottom=False)]
     for x in (lo[0] + 0.03, hi[0] - 0.07):
@@ -409,6 +414,8 @@ def centre_items(rng, room: Room, coffee_table: bool = True) -> list[SceneObject
         rng.choice([-1, 1]) * rng.uniform(0.9, 1.2) * fx,
         rng.choice([-1, 1]) * rng.uniform(0.55, 0.7) * fy,
     )
+    if area is not None:
+        ball_xy = (ball_xy[0] + (x0 + x1) / 2, ball_xy[1] + (y0 + y1) / 2)
     table = [_obj(rng, "coffee_table", merge(parts))] if coffee_table else []
     return table + [
         _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15)

@@ -75,10 +75,10 @@ def build_wide_scene(seed: int, max_flat: int = MAX_FLAT_SURFACES) -> Scene:
         objects += WALL_PIECES[kind](rng, room, spot)
     corners = rng.random(4) < 0.75
     coffee = bool(rng.random() < 0.7)
-    objects += corner_items(rng, room, tuple(corners)) + centre_items(rng, room, coffee)
+    free = _free_area(room, plan)
+    objects += corner_items(rng, room, tuple(corners)) + centre_items(rng, room, coffee, free)
     styled, flat, textures = _restyle(np.random.default_rng([seed, 13]), objects, max_flat)
     light, ambient, diffuse = _light(np.random.default_rng([seed, 14]))
-    free = _free_area(room, plan)
     info = {
         "room_m": [round(2 * room.half_x, 3), round(2 * room.half_y, 3), round(room.height, 3)],
         "wall_pieces": [

@@ -91,4 +91,4 @@ def test_case_runs_draw_a_splits_scenes_for_generated_cases_only():
     assert scene_dir("noisy", runs[0][0]["synth"]) == "noisy-wide100-60-320x240"
     note = split_note(report, report.runs[:1])
     assert "Split `report`" in note and "wide 100 (run seed 100)" in note
-    assert "settings were not chosen on these scenes" in note
+    assert "Settings were not chosen on these scenes." in note

@@ -94,6 +94,10 @@ def test_wide_rooms_and_furniture_vary_within_their_ranges():
             assert (o.vertices >= lo - 1e-9).all() and (o.vertices <= hi + 1e-9).all(), o.name
         x0, x1, y0, y1 = scene.free
         assert x1 - x0 >= synth_wide.AISLE - 1e-9 and y1 - y0 >= synth_wide.AISLE - 1e-9
+        for o in scene.objects:  # the centre items stand clear of the wall pieces
+            if o.name in ("coffee_table", "ball"):
+                lo2, hi2 = o.vertices[:, :2].min(axis=0), o.vertices[:, :2].max(axis=0)
+                assert (lo2 >= [x0, y0]).all() and (hi2 <= [x1, y1]).all(), o.name
         assert len(scene.info["wall_pieces"]) >= 2
         rooms.append(ext)
         pieces.add(tuple((p["kind"], p["wall"]) for p in scene.info["wall_pieces"]))
