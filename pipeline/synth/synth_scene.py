@@ -1,9 +1,10 @@
 """The procedural indoor scene behind the synthetic RGB-D generator (:mod:`pipeline.synth.synth`).
 
-World frame: metres, z up, floor at z = 0. The room spans x in [-2.5, 2.5], y in [-2, 2] and
-z in [0, 2.7]; its six surfaces face inwards, furniture faces outwards. The camera moves in the
-free middle of the room, so furniture stands along the walls, in the corners and (low) in the
-centre.
+World frame: metres, z up, floor at z = 0. The default room (:func:`build_scene`) spans x in
+[-2.5, 2.5], y in [-2, 2] and z in [0, 2.7]; a :class:`Room` gives other extents (the wide family,
+:mod:`pipeline.synth.synth_wide`). Its six surfaces face inwards, furniture faces outwards. The
+camera moves in the free middle of the room, so furniture stands along the walls, in the corners
+and (low) in the centre.
 
 Every surface point's colour is a procedural function of the 3D point, the object it belongs to and
 the surface normal (:func:`surface_colour`): a soft checkerboard, stripes or a second noise layer,
@@ -14,19 +15,25 @@ the vertex colours of the ground-truth mesh agree.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from pipeline.synth.synth_mesh import (
+    box,
+    box_faces,
+    cylinder_mesh,
+    merge,
+    sphere_mesh,
+    vertex_normals,
+)
+
 ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT = 2.5, 2.0, 2.7
-GRID_STEP = 0.05
-"""Edge length (m) of the grids that planar faces are split into (vertex-colour resolution)."""
 WALL_GAP = 0.02
 """Gap (m) between furniture and the wall behind it (no coincident faces)."""
 NOISE_GRID = 32
-_LIGHT = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+_LIGHT = tuple(float(c) for c in np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0]))
 _OCTAVES = ((1.0, 0.55), (2.07, 0.3), (4.31, 0.15))
 
 
@@ -42,6 +49,7 @@ class Texture:
     period: float  # metres per pattern cycle
     noise_freq: float  # cycles per metre of the lowest noise octave
     noise_offset: np.ndarray  # (3,) shift into the noise lattice, decorrelates objects
+    shade: float = 0.5  # amplitude of the brightness noise around 0.7 (small: near-uniform)
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,130 +63,47 @@ class SceneObject:
     texture: Texture
 
 
+@dataclass(frozen=True)
+class Room:
+    """The room's extent (m): x in [-half_x, half_x], y in [-half_y, half_y], z in [0, height]."""
+
+    half_x: float = ROOM_HALF_X
+    half_y: float = ROOM_HALF_Y
+    height: float = ROOM_HEIGHT
+
+    @property
+    def walls(self) -> tuple:
+        """Each wall (order -y, +x, +y, -x): (origin on the floor at the wall's middle, along-wall
+        axis, inward normal, length)."""
+        hx, hy = self.half_x, self.half_y
+        return (
+            ((0.0, -hy), (1.0, 0.0), (0.0, 1.0), 2 * hx),
+            ((hx, 0.0), (0.0, 1.0), (-1.0, 0.0), 2 * hy),
+            ((0.0, hy), (-1.0, 0.0), (0.0, -1.0), 2 * hx),
+            ((-hx, 0.0), (0.0, -1.0), (1.0, 0.0), 2 * hy),
+        )
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """The whole room. ``noise_grid`` is the (G, G, G) periodic value-noise lattice in [0, 1]."""
+    """The whole room. ``noise_grid`` is the (G, G, G) periodic value-noise lattice in [0, 1].
+    Surfaces are lit by one directional light (unit ``light``, world frame) with a Lambert term:
+    brightness ``ambient + diffuse * cos``. ``free`` (x0, x1, y0, y1) is the floor area that no
+    wall piece stands on (None: not recorded), ``flat`` the indices of near-uniform objects and
+    ``info`` what a scene family drew, for the metadata."""
 
     objects: tuple[SceneObject, ...]
     noise_grid: np.ndarray
+    room: Room = Room()
+    light: tuple[float, ...] = _LIGHT
+    ambient: float = 0.85
+    diffuse: float = 0.15
+    free: tuple[float, float, float, float] | None = None
+    flat: frozenset[int] = frozenset()
+    info: dict = field(default_factory=dict)
 
 
-# ---------------------------------------------------------------- mesh primitives
-
-
-def _quad(origin, u, v, step: float = GRID_STEP) -> tuple[np.ndarray, np.ndarray]:
-    """Rectangle ``origin + s u + t v`` (s, t in [0, 1]) as a grid of triangles with normal
-    u x v."""
-    origin, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
-    nu = max(1, int(np.ceil(np.linalg.norm(u) / step - 1e-9)))
-    nv = max(1, int(np.ceil(np.linalg.norm(v) / step - 1e-9)))
-    s, t = np.linspace(0.0, 1.0, nu + 1), np.linspace(0.0, 1.0, nv + 1)
-    verts = origin + s[:, None, None] * u + t[None, :, None] * v
-    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
-    a = (i * (nv + 1) + j).ravel()
-    b, d = a + nv + 1, a + 1
-    tris = np.concatenate([np.stack([a, b, b + 1], 1), np.stack([a, b + 1, d], 1)])
-    return verts.reshape(-1, 3), tris.astype(np.int32)
-
-
-def _merge(parts) -> tuple[np.ndarray, np.ndarray]:
-    """Concatenate (vertices, triangles) pairs into one mesh."""
-    verts, tris, offset = [], [], 0
-    for v, t in parts:
-        verts.append(v)
-        tris.append(t + offset)
-        offset += len(v)
-    return np.concatenate(verts), np.concatenate(tris).astype(np.int32)
-
-
-def _box_faces(lo, hi, inward: bool = False, skip_bottom: bool = False):
-    """The six faces of the axis-aligned box [lo, hi], as a list of (vertices, triangles) pairs,
-    facing out (or in for the room). Order: -x, +x, -y, +y, -z, +z (minus skipped)."""
-    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    ext = hi - lo
-    faces = []
-    for k in range(3):
-        i, j = (k + 1) % 3, (k + 2) % 3
-        u, v = np.zeros(3), np.zeros(3)
-        u[i], v[j] = ext[i], ext[j]
-        for side in (0, 1):
-            if k == 2 and side == 0 and skip_bottom:
-                continue
-            origin = lo.copy()
-            if side:
-                origin[k] = hi[k]
-            outward_positive = bool(side) != inward  # u x v = +e_k
-            faces.append(_quad(origin, u, v) if outward_positive else _quad(origin, v, u))
-    return faces
-
-
-def _box(lo, hi, skip_bottom: bool = True):
-    return _merge(_box_faces(lo, hi, skip_bottom=skip_bottom))
-
-
-def _ring_bands(first: int, rings: int, per_ring: int) -> list[np.ndarray]:
-    """Two triangles per quad between consecutive vertex rings (``rings`` rings of ``per_ring``
-    vertices from index ``first``), in open3d's order and orientation."""
-    j = np.arange(per_ring)
-    j1 = (j + 1) % per_ring
-    bands = []
-    for i in range(rings - 1):
-        b1 = first + per_ring * i
-        b2 = b1 + per_ring
-        bands.append(np.stack([np.stack([b2 + j, b1 + j1, b1 + j], 1),
-                               np.stack([b2 + j, b2 + j1, b1 + j1], 1)], 1).reshape(-1, 3))
-    return bands
-
-
-def _caps(per_ring: int, last_ring: int) -> np.ndarray:
-    """Fans from the top pole (vertex 0) to the first ring and from the bottom pole (vertex 1)
-    to the ring starting at ``last_ring``, interleaved as open3d builds them."""
-    j = np.arange(per_ring)
-    j1 = (j + 1) % per_ring
-    caps = [np.stack([np.zeros_like(j), 2 + j, 2 + j1], 1),
-            np.stack([np.ones_like(j), last_ring + j1, last_ring + j], 1)]
-    return np.stack(caps, 1).reshape(-1, 3)
-
-
-def cylinder_mesh(
-    radius: float, height: float, resolution: int, split: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Closed cylinder about the z axis, centred at the origin: the same vertices (bit for bit)
-    and triangles as open3d's ``TriangleMesh.create_cylinder``, without open3d."""
-    step, z_step = 2.0 * math.pi / resolution, height / split
-    verts = [(0.0, 0.0, height * 0.5), (0.0, 0.0, -height * 0.5)]
-    for i in range(split + 1):
-        z = height * 0.5 - z_step * i
-        verts += [
-            (math.cos(step * j) * radius, math.sin(step * j) * radius, z) for j in range(resolution)
-        ]
-    tris = np.concatenate(
-        [_caps(resolution, 2 + resolution * split)] + _ring_bands(2, split + 1, resolution)
-    )
-    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
-
-
-def sphere_mesh(radius: float, resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """UV sphere centred at the origin: the same vertices (bit for bit) and triangles as
-    open3d's ``TriangleMesh.create_sphere``, without open3d."""
-    step = math.pi / resolution
-    verts = [(0.0, 0.0, radius), (0.0, 0.0, -radius)]
-    for i in range(1, resolution):
-        a = step * i
-        verts += [
-            (
-                math.sin(a) * math.cos(step * j) * radius,
-                math.sin(a) * math.sin(step * j) * radius,
-                math.cos(a) * radius,
-            )
-            for j in range(2 * resolution)
-        ]
-    per_ring = 2 * resolution
-    tris = np.concatenate(
-        [_caps(per_ring, 2 + per_ring * (resolution - 2))]
-        + _ring_bands(2, resolution - 1, per_ring)
-    )
-    return np.array(verts, dtype=np.float64), tris.astype(np.int32)
+# ---------------------------------------------------------------- placed primitives
 
 
 def _cylinder(base_xy, z0: float, radius: float, height: float):
@@ -262,41 +187,60 @@ def surface_colour(scene: Scene, obj: int, pts: np.ndarray, normals: np.ndarray)
             sa = sa * np.sin(2.0 * np.pi / tex.period * np.einsum("nc,c->n", pts, tex.dir_b))
         pat = 0.5 + 0.5 * np.tanh(1.8 * sa)
     col = tex.base * (1.0 - pat[:, None]) + tex.accent * pat[:, None]
-    bright = 0.7 + 0.5 * (fbm(scene.noise_grid, pts, tex.noise_freq, tex.noise_offset) - 0.5)
-    light = 0.85 + 0.15 * np.clip(np.einsum("nc,c->n", normals, _LIGHT), -1.0, 1.0)
+    bright = 0.7 + tex.shade * (fbm(scene.noise_grid, pts, tex.noise_freq, tex.noise_offset) - 0.5)
+    cos = np.clip(np.einsum("nc,c->n", normals, np.asarray(scene.light)), -1.0, 1.0)
+    light = scene.ambient + scene.diffuse * cos
     return np.clip(col * (bright * light)[:, None], 0.0, 1.0)
 
 
 # ---------------------------------------------------------------- layout
 
-# Each wall: (origin on the floor at the wall's middle, along-wall axis, inward normal, length).
-_WALLS = (
-    ((0.0, -ROOM_HALF_Y), (1.0, 0.0), (0.0, 1.0), 2 * ROOM_HALF_X),
-    ((ROOM_HALF_X, 0.0), (0.0, 1.0), (-1.0, 0.0), 2 * ROOM_HALF_Y),
-    ((0.0, ROOM_HALF_Y), (-1.0, 0.0), (0.0, -1.0), 2 * ROOM_HALF_X),
-    ((-ROOM_HALF_X, 0.0), (0.0, -1.0), (1.0, 0.0), 2 * ROOM_HALF_Y),
-)
+
+@dataclass(frozen=True)
+class Spot:
+    """Where a wall piece stands: the wall (an index into :attr:`Room.walls`), the along-wall span
+    (metres from the wall's middle) it may use, and a factor on its depth and height. ``span``
+    None: anywhere at least 0.75 m from the corners (the default layout's rule); otherwise the
+    piece's length is first scaled too, then capped to the span."""
+
+    wall: int
+    span: tuple[float, float] | None = None
+    scale: float = 1.0
 
 
-def _wall_box(wall: int, a0, a1, d0, d1, z0, z1):
+PIECE_DEPTH = {"sofa": 0.85, "shelf": 0.35, "table": 0.8, "cabinet": 0.45}
+"""How far (m) each wall piece reaches into the room at scale 1, beyond the wall gap."""
+
+
+def _wall_box(room: Room, wall: int, a0, a1, d0, d1, z0, z1) -> tuple[np.ndarray, np.ndarray]:
     """World box of the wall-local block: along-wall [a0, a1], distance from the wall [d0, d1]
     (plus the gap), height [z0, z1]. Returns (lo, hi)."""
-    corners = [_wall_point(wall, a, d) for a in (a0, a1) for d in (d0, d1)]
+    corners = [_wall_point(room, wall, a, d) for a in (a0, a1) for d in (d0, d1)]
     lo2, hi2 = np.min(corners, axis=0), np.max(corners, axis=0)
     return np.array([lo2[0], lo2[1], z0]), np.array([hi2[0], hi2[1], z1])
 
 
-def _wall_point(wall: int, a: float, d: float) -> np.ndarray:
-    o, t, n, _ = _WALLS[wall]
+def _wall_point(room: Room, wall: int, a: float, d: float) -> np.ndarray:
+    o, t, n, _ = room.walls[wall]
     return np.asarray(o) + a * np.asarray(t) + (d + WALL_GAP) * np.asarray(n)
 
 
-def _room(rng: np.random.Generator) -> list[SceneObject]:
+def _place(rng, room: Room, spot: Spot, length: float) -> tuple[float, float]:
+    """The piece's (length, centre along the wall) for its drawn ``length``."""
+    if spot.span is None:
+        half = room.walls[spot.wall][3] / 2
+        return length, rng.uniform(-1, 1) * max(0.0, half - 0.75 - length / 2)
+    lo, hi = spot.span
+    length = min(length * spot.scale, hi - lo)
+    return length, lo + length / 2 + rng.uniform(0.0, max(0.0, hi - lo - length))
+
+
+def room_surfaces(rng: np.random.Generator, room: Room) -> list[SceneObject]:
     """Floor (planks), four walls (wallpaper) and ceiling, each its own object, facing inwards."""
-    lo, hi = (-ROOM_HALF_X, -ROOM_HALF_Y, 0.0), (ROOM_HALF_X, ROOM_HALF_Y, ROOM_HEIGHT)
+    lo, hi = (-room.half_x, -room.half_y, 0.0), (room.half_x, room.half_y, room.height)
     names = ("wall_-x", "wall_+x", "wall_-y", "wall_+y", "floor", "ceiling")
     out = []
-    for name, (v, t) in zip(names, _box_faces(lo, hi, inward=True), strict=True):
+    for name, (v, t) in zip(names, box_faces(lo, hi, inward=True), strict=True):
         if name == "floor":
             wood = _colour(rng, (0.4, 0.6), (0.45, 0.65))
             tex = _texture(rng, "stripes", wood, wood * 0.6, 0.18)  # planks
@@ -315,151 +259,181 @@ def _obj(rng, name, mesh, **tex) -> SceneObject:
     return SceneObject(name, mesh[0], mesh[1], _texture(rng, **tex))
 
 
-def _sofa(rng, wall):
-    length = rng.uniform(1.8, 2.2)
-    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
-    h = length / 2
+def _sofa(rng, room: Room, spot: Spot):
+    w, s = spot.wall, spot.scale
+    length, a = _place(rng, room, spot, rng.uniform(1.8, 2.2))
+    h, d = length / 2, PIECE_DEPTH["sofa"] * s
     parts = [
-        _box(*_wall_box(wall, a - h, a + h, 0.0, 0.85, 0.0, 0.42)),
-        _box(*_wall_box(wall, a - h, a + h, 0.0, 0.22, 0.42, 0.85)),
-        _box(*_wall_box(wall, a - h, a - h + 0.18, 0.22, 0.85, 0.42, 0.62)),
-        _box(*_wall_box(wall, a + h - 0.18, a + h, 0.22, 0.85, 0.42, 0.62)),
+        box(*_wall_box(room, w, a - h, a + h, 0.0, d, 0.0, 0.42 * s)),
+        box(*_wall_box(room, w, a - h, a + h, 0.0, 0.22 * s, 0.42 * s, 0.85 * s)),
+        box(*_wall_box(room, w, a - h, a - h + 0.18, 0.22 * s, d, 0.42 * s, 0.62 * s)),
+        box(*_wall_box(room, w, a + h - 0.18, a + h, 0.22 * s, d, 0.42 * s, 0.62 * s)),
     ]
-    cushion = _sphere((*_wall_point(wall, a + 0.3 * h, 0.4), 0.58), 0.14)
-    painting = _box(*_wall_box(wall, a - 0.5, a + 0.5, -WALL_GAP, 0.0, 1.3, 1.95))
+    cushion = _sphere((*_wall_point(room, w, a + 0.3 * h, 0.4 * s), 0.58 * s), 0.14 * s)
+    painting = box(*_wall_box(room, w, a - 0.5, a + 0.5, -WALL_GAP, 0.0, 1.3, 1.95))
     return [
-        _obj(rng, "sofa", _merge(parts)),
+        _obj(rng, "sofa", merge(parts)),
         _obj(rng, "cushion", cushion),
         _obj(rng, "painting", painting, kind="checker"),
     ]
 
 
-def _shelf(rng, wall):
-    width, height, depth = rng.uniform(0.9, 1.3), rng.uniform(1.6, 2.0), 0.35
-    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - width / 2)
+def _shelf(rng, room: Room, spot: Spot):
+    w, s = spot.wall, spot.scale
+    width, height = rng.uniform(0.9, 1.3), rng.uniform(1.6, 2.0)
+    width, a = _place(rng, room, spot, width)
+    height, depth = min(height * s, room.height - 0.3), PIECE_DEPTH["shelf"] * s
     a0, a1 = a - width / 2, a + width / 2
     levels = np.linspace(0.0, height - 0.03, 5)
     parts = [
-        _box(*_wall_box(wall, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
-        _box(*_wall_box(wall, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
-        _box(*_wall_box(wall, a0, a1, 0.0, 0.02, 0.0, height)),
+        box(*_wall_box(room, w, a0, a0 + 0.03, 0.0, depth, 0.0, height)),
+        box(*_wall_box(room, w, a1 - 0.03, a1, 0.0, depth, 0.0, height)),
+        box(*_wall_box(room, w, a0, a1, 0.0, 0.02, 0.0, height)),
     ]
     parts += [
-        _box(*_wall_box(wall, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels
+        box(*_wall_box(room, w, a0 + 0.03, a1 - 0.03, 0.02, depth, z, z + 0.03)) for z in levels
     ]
-    out = [_obj(rng, "shelf", _merge(parts))]
+    out = [_obj(rng, "shelf", merge(parts))]
     for level, z in enumerate(levels[:-1]):
         x = a0 + 0.05 + rng.uniform(0.0, 0.1)
         while x < a1 - 0.2:
-            w, bh, bd = rng.uniform(0.04, 0.12), rng.uniform(0.15, 0.3), rng.uniform(0.18, 0.28)
-            book = _box(*_wall_box(wall, x, x + w, 0.03, 0.03 + bd, z + 0.03, z + 0.03 + bh))
+            bw, bh, bd = rng.uniform(0.04, 0.12), rng.uniform(0.15, 0.3), rng.uniform(0.18, 0.28)
+            bh, bd = bh * s, bd * s
+            book = box(*_wall_box(room, w, x, x + bw, 0.03, 0.03 + bd, z + 0.03, z + 0.03 + bh))
             out.append(_obj(rng, f"book_{level}", book, kind="stripes"))
-            x += w + rng.uniform(0.0, 0.15)
+            x += bw + rng.uniform(0.0, 0.15)
     return out
 
 
-def _table(rng, wall):
-    length, depth = rng.uniform(1.2, 1.6), 0.8
-    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
+def _table(rng, room: Room, spot: Spot):
+    w, s = spot.wall, spot.scale
+    length, a = _place(rng, room, spot, rng.uniform(1.2, 1.6))
+    depth = PIECE_DEPTH["table"] * s
     a0, a1 = a - length / 2, a + length / 2
-    parts = [_box(*_wall_box(wall, a0, a1, 0.0, depth, 0.72, 0.76), skip_bottom=False)]
+    parts = [box(*_wall_box(room, w, a0, a1, 0.0, depth, 0.72, 0.76), skip_bottom=False)]
     for la in (a0 + 0.05, a1 - 0.1):
         for ld in (0.05, depth - 0.1):
-            parts.append(_box(*_wall_box(wall, la, la + 0.05, ld, ld + 0.05, 0.0, 0.72)))
-    vase_xy = _wall_point(wall, a + rng.uniform(-0.3, 0.3) * length, 0.3)
-    ball_xy = _wall_point(wall, a - 0.3 * length, 0.45)
+            parts.append(box(*_wall_box(room, w, la, la + 0.05, ld, ld + 0.05, 0.0, 0.72)))
+    vase_xy = _wall_point(room, w, a + rng.uniform(-0.3, 0.3) * length, 0.3 * s)
+    ball_xy = _wall_point(room, w, a - 0.3 * length, 0.45 * s)
     return [
-        _obj(rng, "table", _merge(parts)),
+        _obj(rng, "table", merge(parts)),
         _obj(rng, "vase", _cylinder(vase_xy, 0.76, 0.07, 0.25)),
         _obj(rng, "table_ball", _sphere((*ball_xy, 0.76 + 0.1), 0.1)),
     ]
 
 
-def _cabinet(rng, wall):
+def _cabinet(rng, room: Room, spot: Spot):
+    w, s = spot.wall, spot.scale
     length, height = rng.uniform(0.9, 1.2), rng.uniform(0.8, 1.0)
-    a = rng.uniform(-1, 1) * max(0.0, _WALLS[wall][3] / 2 - 0.75 - length / 2)
-    body = _box(*_wall_box(wall, a - length / 2, a + length / 2, 0.0, 0.45, 0.0, height))
-    painting = _box(
-        *_wall_box(wall, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4, height + 1.0)
+    length, a = _place(rng, room, spot, length)
+    height, depth = height * s, PIECE_DEPTH["cabinet"] * s
+    body = box(*_wall_box(room, w, a - length / 2, a + length / 2, 0.0, depth, 0.0, height))
+    painting = box(
+        *_wall_box(room, w, a - 0.35, a + 0.35, -WALL_GAP, 0.0, height + 0.4, height + 1.0)
     )
-    lamp_xy = _wall_point(wall, a + 0.25 * length, 0.2)
+    jar_xy = _wall_point(room, w, a + 0.25 * length, 0.2 * s)
+    globe_xy = _wall_point(room, w, a - 0.25 * length, 0.2 * s)
     return [
         _obj(rng, "cabinet", body),
         _obj(rng, "painting", painting, kind="stripes"),
-        _obj(rng, "jar", _cylinder(lamp_xy, height, 0.09, 0.3)),
+        _obj(rng, "jar", _cylinder(jar_xy, height, 0.09, 0.3)),
+        _obj(rng, "globe", _sphere((*globe_xy, height + 0.12), 0.12)),
+    ]
+
+
+WALL_PIECES = {"sofa": _sofa, "shelf": _shelf, "table": _table, "cabinet": _cabinet}
+"""The pieces that stand against a wall: ``make(rng, room, spot)`` -> objects."""
+
+
+def _lamp(rng, c):
+    return [
+        _obj(rng, "lamp_base", _cylinder(c, 0.0, 0.18, 0.04)),
+        _obj(rng, "lamp_pole", _cylinder(c, 0.04, 0.02, 1.45)),
+        _obj(rng, "lamp_shade", _cylinder(c, 1.45, 0.2, 0.3), kind="stripes"),
+    ]
+
+
+def _plant(rng, c):
+    return [
+        _obj(rng, "pot", _cylinder(c, 0.0, 0.16, 0.4)),
+        _obj(rng, "plant", _sphere(c + np.array([0.0, 0.0, 0.7]), 0.3), kind="noise"),
+    ]
+
+
+def _bin(rng, c):
+    return [_obj(rng, "bin", _cylinder(c, 0.0, 0.15, 0.38), kind="stripes")]
+
+
+def _crates(rng, c):
+    return [
+        _obj(rng, "crate", box(c + np.array([-0.25, -0.2, 0.0]), c + np.array([0.25, 0.2, 0.45]))),
         _obj(
-            rng, "globe", _sphere((*_wall_point(wall, a - 0.25 * length, 0.2), height + 0.12), 0.12)
+            rng,
+            "crate",
+            box(c + np.array([-0.18, -0.15, 0.45]), c + np.array([0.18, 0.15, 0.75])),
         ),
     ]
 
 
-def _corner_items(rng) -> list[SceneObject]:
-    """A floor lamp, a plant, a bin and stacked boxes in the four corners, in a seeded order."""
+CORNER_ITEMS = ("lamp", "plant", "bin", "crates")
+
+
+def corner_items(rng, room: Room, keep=(True,) * 4) -> list[SceneObject]:
+    """A floor lamp, a plant, a bin and stacked boxes (those ``keep`` marks, in the order of
+    :data:`CORNER_ITEMS`) in the four corners, in a seeded order."""
     corners = [
-        np.array([sx * (ROOM_HALF_X - 0.35), sy * (ROOM_HALF_Y - 0.35), 0.0])
+        np.array([sx * (room.half_x - 0.35), sy * (room.half_y - 0.35), 0.0])
         for sx in (-1, 1)
         for sy in (-1, 1)
     ]
     c = [corners[i] for i in rng.permutation(4)]
-    return [
-        _obj(rng, "lamp_base", _cylinder(c[0], 0.0, 0.18, 0.04)),
-        _obj(rng, "lamp_pole", _cylinder(c[0], 0.04, 0.02, 1.45)),
-        _obj(rng, "lamp_shade", _cylinder(c[0], 1.45, 0.2, 0.3), kind="stripes"),
-        _obj(rng, "pot", _cylinder(c[1], 0.0, 0.16, 0.4)),
-        _obj(rng, "plant", _sphere(c[1] + np.array([0.0, 0.0, 0.7]), 0.3), kind="noise"),
-        _obj(rng, "bin", _cylinder(c[2], 0.0, 0.15, 0.38), kind="stripes"),
-        _obj(
-            rng,
-            "crate",
-            _box(c[3] + np.array([-0.25, -0.2, 0.0]), c[3] + np.array([0.25, 0.2, 0.45])),
-        ),
-        _obj(
-            rng,
-            "crate",
-            _box(c[3] + np.array([-0.18, -0.15, 0.45]), c[3] + np.array([0.18, 0.15, 0.75])),
-        ),
-    ]
+    out = []
+    for make, corner, on in zip((_lamp, _plant, _bin, _crates), c, keep, strict=True):
+        if on:
+            out += make(rng, corner)
+    return out
 
 
-def _centre_items(rng) -> list[SceneObject]:
-    """A low coffee table near the middle (the camera passes above it) and a ball on the floor."""
+def centre_items(rng, room: Room, coffee_table: bool = True, area=None) -> list[SceneObject]:
+    """A low coffee table near the middle (the camera passes above it) and a ball on the floor.
+    ``area`` (x0, x1, y0, y1): the floor clear of wall pieces, whose middle they stand around
+    (None: the room's middle, spread as in the default room)."""
+    fx, fy = room.half_x / ROOM_HALF_X, room.half_y / ROOM_HALF_Y
     cx, cy = rng.uniform(-0.2, 0.2), rng.uniform(-0.15, 0.15)
+    if area is not None:  # the ball at most 0.75 / 0.7 of the way to the area's edges
+        x0, x1, y0, y1 = area
+        fx, fy = (x1 - x0) / 2 / 1.6, (y1 - y0) / 2
+        cx, cy = cx + (x0 + x1) / 2, cy + (y0 + y1) / 2
     lo, hi = np.array([cx - 0.45, cy - 0.28]), np.array([cx + 0.45, cy + 0.28])
-    parts = [_box((lo[0], lo[1], 0.38), (hi[0], hi[1], 0.42), skip_bottom=False)]
+    parts = [box((lo[0], lo[1], 0.38), (hi[0], hi[1], 0.42), skip_bottom=False)]
     for x in (lo[0] + 0.03, hi[0] - 0.07):
         for y in (lo[1] + 0.03, hi[1] - 0.07):
-            parts.append(_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
+            parts.append(box((x, y, 0.0), (x + 0.04, y + 0.04, 0.38)))
     ball_xy = (
-        rng.choice([-1, 1]) * rng.uniform(0.9, 1.2),
-        rng.choice([-1, 1]) * rng.uniform(0.55, 0.7),
+        rng.choice([-1, 1]) * rng.uniform(0.9, 1.2) * fx,
+        rng.choice([-1, 1]) * rng.uniform(0.55, 0.7) * fy,
     )
-    return [
-        _obj(rng, "coffee_table", _merge(parts)),
-        _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15),
+    if area is not None:
+        ball_xy = (ball_xy[0] + (x0 + x1) / 2, ball_xy[1] + (y0 + y1) / 2)
+    table = [_obj(rng, "coffee_table", merge(parts))] if coffee_table else []
+    return table + [
+        _obj(rng, "ball", _sphere((*ball_xy, 0.15), 0.15), kind="checker", period=0.15)
     ]
 
 
 def build_scene(seed: int) -> Scene:
-    """The seeded room: surfaces, a sofa, a shelf with books, a table, a cabinet (each against a
-    seeded wall), corner items and a coffee table. Same seed, same scene, bit for bit."""
+    """The seeded room of the default family: surfaces, a sofa, a shelf with books, a table, a
+    cabinet (each against a seeded wall), corner items and a coffee table. Same seed, same scene,
+    bit for bit."""
     rng = np.random.default_rng([seed, 0])
     grid = rng.random((NOISE_GRID,) * 3)
-    objects = _room(rng)
-    for item, wall in zip((_sofa, _shelf, _table, _cabinet), rng.permutation(4), strict=True):
-        objects += item(rng, int(wall))
-    objects += _corner_items(rng) + _centre_items(rng)
+    room = Room()
+    objects = room_surfaces(rng, room)
+    for item, wall in zip(WALL_PIECES.values(), rng.permutation(4), strict=True):
+        objects += item(rng, room, Spot(int(wall)))
+    objects += corner_items(rng, room) + centre_items(rng, room)
     return Scene(tuple(objects), grid)
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Unit vertex normals (V, 3): the sum of the (area-weighted) normals of the triangles at each
-    vertex, accumulated in triangle order, as open3d's ``compute_vertex_normals`` does."""
-    v0, v1, v2 = (vertices[triangles[:, k]] for k in range(3))
-    face = np.cross(v1 - v0, v2 - v0)
-    acc = np.zeros_like(vertices)
-    np.add.at(acc, triangles.reshape(-1), np.repeat(face, 3, axis=0))
-    norm = np.sqrt((acc * acc).sum(axis=1, keepdims=True))
-    return np.divide(acc, norm, out=np.zeros_like(acc), where=norm > 0)
 
 
 def scene_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -471,7 +445,7 @@ def scene_mesh(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
         surface_colour(scene, k, o.vertices, n)
         for k, (o, n) in enumerate(zip(scene.objects, normals, strict=True))
     ]
-    verts, tris = _merge([(o.vertices, o.triangles) for o in scene.objects])
+    verts, tris = merge([(o.vertices, o.triangles) for o in scene.objects])
     return verts, tris, np.concatenate(normals), np.concatenate(colours)
 
 
