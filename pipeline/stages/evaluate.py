@@ -315,8 +315,9 @@ def _cameras(
             return None, f"no scan frame within {o.max_time_diff} s of a pose of {gt_traj}"
         order = np.argsort(i_scan)  # DepthStream reads forward
         frames, poses, source = i_scan[order], p_gt[i_gt[order]], f"gt_traj {gt_traj}"
-    elif scan_poses and all(p is not None for p in scan_poses):
-        frames, poses, source = np.arange(len(scan_poses)), np.stack(scan_poses), "scan"
+    elif any(p is not None for p in scan_poses):
+        frames = np.array([i for i, p in enumerate(scan_poses) if p is not None])
+        poses, source = np.stack([scan_poses[i] for i in frames]), "scan"
     else:
         return None, "the scan carries no ground-truth poses and no --gt-traj was given"
     stream = DepthStream(reader)
@@ -470,11 +471,14 @@ def run(
         names = ARTIFACTS["eval"]
         reader = ScanReader(scan[0])
         stamps, gt_poses, held = _scan_ground_truth(reader, cfg.eval.heldout_every)
-        has_gt = all(p is not None for p in gt_poses)
+        # a recording's ground truth may miss some frames (TUM's motion capture starts after the
+        # camera and has gaps): the trajectory metrics use the frames that have a pose
+        with_gt = [i for i, p in enumerate(gt_poses) if p is not None]
+        has_gt = bool(with_gt)
         gt = user.get("gt_traj")
         if gt is None and has_gt:
             gt = tmp / names["gt_trajectory"]
-            write_tum(gt, stamps, np.stack(gt_poses))
+            write_tum(gt, [stamps[i] for i in with_gt], np.stack([gt_poses[i] for i in with_gt]))
         cams, why = _cameras(reader, stamps, gt_poses, user.get("gt_traj"), cfg.eval)
         pictures: dict = {}
         metrics = evaluate(

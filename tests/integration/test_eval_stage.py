@@ -206,3 +206,27 @@ def test_eval_culls_with_gt_traj_when_the_scan_has_no_poses(tmp_path, capsys):
     assert "eval: WARNING: the ground-truth mesh is NOT culled" in out
     assert "NOT culled" in (ws / "eval" / "report.md").read_text()
     assert "NOT culled" in (ws / "eval" / "report.html").read_text()
+
+
+def test_eval_scores_the_frames_that_have_ground_truth(tmp_path):
+    """A recording whose ground truth misses some frames (TUM's motion capture starts after the
+    camera): ATE over the frames that have a pose, not no ATE at all."""
+    from pipeline.recipes import load_recipe
+    from pipeline.stages import evaluate, ingest, slam
+    from spslam.config import from_dict, to_dict
+
+    scene = tiny_scene(tmp_path, frames=6, name="scene-partial-gt")
+    gt_file = scene / "groundtruth.txt"
+    lines = gt_file.read_text().splitlines()
+    poses = [i for i, line in enumerate(lines) if line and not line.startswith("#")]
+    gt_file.write_text("\n".join(s for i, s in enumerate(lines) if i not in poses[:2]) + "\n")
+    base = to_dict(load_recipe("synthetic", ()))
+    for section, values in {**FAST, "eval": {"recon_points": 2000}}.items():
+        base[section].update(values)
+    cfg = from_dict(base)
+    ws = Workspace(tmp_path / "ws")
+    ingest.run(ws, cfg, scene, log=print)
+    slam.run(ws, cfg, log=print)
+    m = evaluate.run(ws, cfg, log=print)
+    assert m["ate"]["matched"] == 4 and m["ate"]["rmse"] < 0.05
+    assert m["inputs"]["gt_traj_from"] == "scan"
