@@ -125,11 +125,8 @@ def result_file(base: Path, ext: str) -> Path:
     return base.with_name(base.name + ext)
 
 
-def bench_main(doc: str, benchmark: str, prefix: str,
-               run_case: Callable[[str, dict, list, Path, Path], dict],
-               table: Callable[[list[dict]], str]) -> int:
-    """Parse the shared options, run the chosen cases and write ``<prefix><date>-<host>.json``
-    and ``.md`` into the results folder."""
+def bench_parser(doc: str) -> argparse.ArgumentParser:
+    """The options every benchmark shares (a benchmark may add its own)."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="60 frames at 320x240")
     ap.add_argument("--case", action="append", help="run only these cases (repeatable)")
@@ -140,7 +137,31 @@ def bench_main(doc: str, benchmark: str, prefix: str,
                     help="comma-separated seeds: every case runs once per seed (`--set seed=S`) "
                          "and a mean +- std row follows; a single run's ATE varies by about "
                          "0.1 cm between seeds on the 300-frame scenes")
-    args = ap.parse_args()
+    return ap
+
+
+def write_results(out: Path, prefix: str, benchmark: str, tag: str, rows: list[dict],
+                  table: Callable[[list[dict]], str], **extra) -> Path:
+    """Write ``<prefix><date>-<host><tag>.json`` (the rows, with ``extra`` fields) and ``.md``
+    (``table(rows)``) into ``out``; return the common base path."""
+    stamp = time.strftime("%Y-%m-%d")
+    out.mkdir(parents=True, exist_ok=True)
+    base = out / f"{prefix}{stamp}-{platform.node()}{tag}"
+    report = {"benchmark": benchmark, "date": stamp, "host": platform.node(), **extra,
+              "results": rows}
+    result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
+    result_file(base, ".md").write_text(table(rows))
+    print(table(rows))
+    print(f"written to {base}.json / .md")
+    return base
+
+
+def bench_main(doc: str, benchmark: str, prefix: str,
+               run_case: Callable[[str, dict, list, Path, Path], dict],
+               table: Callable[[list[dict]], str]) -> int:
+    """Parse the shared options, run the chosen cases and write ``<prefix><date>-<host>.json``
+    and ``.md`` into the results folder."""
+    args = bench_parser(doc).parse_args()
     all_cases = cases(args.quick)
     names = args.case or list(all_cases)
     work = HERE / "work" / benchmark
@@ -161,14 +182,6 @@ def bench_main(doc: str, benchmark: str, prefix: str,
             print(json.dumps(rows[-1]), flush=True)
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
-    stamp = time.strftime("%Y-%m-%d")
     tag = result_tag(args.quick, args.case or [], args.seeds or [], args.sets)
-    args.out.mkdir(parents=True, exist_ok=True)
-    base = args.out / f"{prefix}{stamp}-{platform.node()}{tag}"
-    report = {"benchmark": benchmark, "date": stamp, "host": platform.node(),
-              "quick": args.quick, "results": rows}
-    result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
-    result_file(base, ".md").write_text(table(rows))
-    print(table(rows))
-    print(f"written to {base}.json / .md")
+    write_results(args.out, prefix, benchmark, tag, rows, table, quick=args.quick)
     return 0
