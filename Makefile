@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
 .PHONY: install sysdeps test lint demo bench bench-quick bench-ingest bench-slam bench-pipeline \
-	bench-priors bench-ba-floor bench-gpu gpu-wheels pretrain-encoder clean
+	bench-priors bench-ba-floor bench-peers bench-gpu gpu-wheels pretrain-encoder clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -48,6 +48,11 @@ bench-slam:
 bench-pipeline:
 	$(BIN)/python bench/bench_pipeline.py
 
+# Open3D's own RGB-D odometry (legacy and tensor API) and dense SLAM on the frames the pipeline
+# sees (TUM fr1/rpy when present, the generated clean and noisy scenes), scored like eval scores ours
+bench-peers:
+	$(BIN)/python bench/bench_peers.py
+
 bench-priors:
 	PYTHONPATH=. $(BIN)/python bench/bench_priors.py
 
@@ -75,7 +80,7 @@ gpu-wheels:
 bench-quick:
 	$(BIN)/python bench/bench_pipeline.py --quick
 
-bench: bench-ingest bench-pipeline
+bench: bench-ingest bench-pipeline bench-peers
 
 clean:
 	rm -rf demo .pytest_cache
