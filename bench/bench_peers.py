@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import shutil
 import sys
 import time
@@ -107,7 +108,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path,
         key = name if seed == 0 else f"{name}-seed{seed}"  # seed 0: the pipeline bench's cache
     got = ingested(key, case, sets, cache, work)
     if got is None:
-        why = f"recording not present at {case.get('source')}"
+        why = f"recording not present at {os.path.relpath(case['source'], HERE.parent)}"
         print(f"peers: {name}: skipped: {why}", file=sys.stderr, flush=True)
         return [{**head, "skipped": why}]
     ws, cfg = got
