@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np
 import open3d as o3d
 from benchlib import HERE, bench_parser, cases, ingested, result_tag, summarise, write_results
-from o3d_peers import DENSE_SLAM, MODES, Camera, PeerRun, run_mode
+from o3d_peers import DENSE_SLAM, INITS, MODES, Camera, PeerRun, run_mode
 
 from pipeline.io.mcap_io import ScanReader
 from pipeline.workspace import Workspace
@@ -81,11 +81,11 @@ def score(run: PeerRun, gt: dict[int, np.ndarray], o: EvalConfig) -> dict:
 
 
 def measure(ws: Workspace, o: EvalConfig, modes: list[str], depth_max: float,
-            label: str = "") -> list[dict]:
+            label: str = "", init: str = "identity") -> list[dict]:
     """Every mode over the ingested scan of ``ws``: one row per mode."""
     reader = ScanReader(ws.artifact("ingest", "scan"))
     info = reader.info
-    cam = Camera(K=info.K, width=info.width, height=info.height, depth_max=depth_max)
+    cam = Camera(K=info.K, width=info.width, height=info.height, depth_max=depth_max, init=init)
     gt = reader.gt_poses()
     rows = []
     for mode in modes:
@@ -98,7 +98,8 @@ def measure(ws: Workspace, o: EvalConfig, modes: list[str], depth_max: float,
 
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path,
-             modes: list[str], depth_max: float, seed: int | None = None) -> list[dict]:
+             modes: list[str], depth_max: float, seed: int | None = None,
+             init: str = "identity") -> list[dict]:
     """The case ingested into ``work`` (a generated one with its scene seed ``seed``), then every
     mode over it; one row per mode, or one ``skipped`` row when its recording is absent."""
     head: dict = {"case": name} if seed is None else {"case": name, "seed": seed}
@@ -113,7 +114,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path,
         return [{**head, "skipped": why}]
     ws, cfg = got
     label = f"{name}{'' if seed is None else f' seed {seed}'}: "
-    return [{**head, **row} for row in measure(ws, cfg.eval, modes, depth_max, label)]
+    return [{**head, **row} for row in measure(ws, cfg.eval, modes, depth_max, label, init)]
 
 
 def mode_means(name: str, runs: list[dict], modes: list[str]) -> list[dict]:
@@ -129,7 +130,8 @@ def mode_means(name: str, runs: list[dict], modes: list[str]) -> list[dict]:
 def table(rows: list[dict], settings: dict) -> str:
     """The Markdown results: the settings, then one row per case, seed and mode."""
     out = [f"Open3D {settings['open3d']} peer on the CPU; depth float32 metres, depth_scale 1.0, "
-           f"depth_max {settings['depth_max_m']} m; ATE: {settings['ate']}; fps: "
+           f"depth_max {settings['depth_max_m']} m; frame-to-frame initial guess: "
+           f"{settings['init']}; ATE: {settings['ate']}; fps: "
            f"{settings['timing']}; dense SLAM: {settings['dense_slam']}.", "",
            "| " + " | ".join(h for h, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
@@ -147,6 +149,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--modes", default=",".join(MODES),
                     help=f"comma-separated modes (default all: {','.join(MODES)})")
     ap.add_argument("--depth-max", type=float, default=4.0, help="Open3D's depth cut, metres")
+    ap.add_argument("--init", choices=INITS, default="identity",
+                    help="the frame-to-frame modes' initial guess: identity (Open3D's) or the "
+                         "previous frame's motion")
     ap.add_argument("--source", type=Path, help="a recording to run on instead of the cases")
     ap.add_argument("--recipe", default="base", help="the recipe --source is ingested with")
     ap.add_argument("--work", type=Path, default=HERE / "work" / "peers",
@@ -183,11 +188,13 @@ def main(argv: list[str] | None = None) -> int:
         seeds = args.seeds if args.seeds and "synth" in case else [None]
         runs = []
         for seed in seeds:
-            runs += run_case(name, case, sets, args.cache, args.work, modes, args.depth_max, seed)
+            runs += run_case(name, case, sets, args.cache, args.work, modes, args.depth_max, seed,
+                             args.init)
         rows += runs + mode_means(name, runs, modes)
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)
     settings = {"open3d": o3d.__version__, "depth_max_m": args.depth_max, "modes": modes,
+                "init": args.init,
                 "ate": "eval's protocol (timestamp association, eval.align), frames with "
                        "ground truth", "timing": "frames / seconds in Open3D's work, reading "
                                                  "the scan left out",
@@ -196,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = [f"frames{args.frames}"] if args.frames else []
     extra += [] if modes == list(MODES) else modes
     extra += [] if args.depth_max == 4.0 else [f"depthmax{args.depth_max}"]
+    extra += [] if args.init == "identity" else [f"init{args.init}"]
     tag = result_tag(args.quick, list(chosen) if args.case or args.source else [],
                      args.seeds or [], [*args.sets, *extra])
     write_results(args.out, "peers-", "peers", tag, rows, lambda r: table(r, settings),

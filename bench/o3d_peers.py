@@ -17,8 +17,10 @@ Every mode turns a stream of frames into a camera-to-world trajectory, on the CP
   point-to-plane tracking (``track_frame_to_model``'s default).
 
 Frame-to-frame modes chain relative motions: the odometry of source = frame i onto target =
-frame i-1 (identity initial guess, as Open3D's reconstruction system does for adjacent frames)
-maps camera i's coordinates into camera i-1's, so ``pose_i = pose_{i-1} @ T``. A failed frame
+frame i-1 maps camera i's coordinates into camera i-1's, so ``pose_i = pose_{i-1} @ T``. Its
+initial guess is the identity (``init="identity"``, as Open3D's reconstruction system does for
+adjacent frames) or the previous frame's motion (``init="velocity"``, constant velocity; the
+dense SLAM mode always starts from the previous pose, as Open3D's example does). A failed frame
 (legacy: ``success`` false; tensor API: an exception; any mode: a non-finite result) keeps
 identity motion and counts as a failure.
 
@@ -44,6 +46,7 @@ import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
+INITS = ("identity", "velocity")
 MODES = ("legacy-color", "legacy-hybrid", "t-point2plane", "t-intensity", "t-hybrid",
          "t-dense-slam")
 
@@ -62,6 +65,8 @@ class Camera:
     width: int
     height: int
     depth_max: float = 4.0
+    init: str = "identity"
+    """The frame-to-frame modes' initial guess: one of :data:`INITS`."""
 
 
 @dataclass
@@ -101,9 +106,9 @@ class LegacyOdometry:
             o3d.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
             depth_scale=1.0, depth_trunc=self.depth_max, convert_rgb_to_intensity=True)
 
-    def relative(self, source, target) -> np.ndarray | None:
+    def relative(self, source, target, init: np.ndarray) -> np.ndarray | None:
         ok, T, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
-            source, target, self.intrinsic, np.eye(4), self.jacobian, self.option)
+            source, target, self.intrinsic, init, self.jacobian, self.option)
         return np.asarray(T) if ok else None
 
 
@@ -114,7 +119,6 @@ class TensorOdometry:
         self.K = o3c.Tensor(cam.K, o3c.float64)
         self.method = method
         self.depth_max = cam.depth_max
-        self.init = o3c.Tensor(np.eye(4), o3c.float64)
 
     def image(self, rgb: np.ndarray, depth: np.ndarray):
         return o3d.t.geometry.RGBDImage(
@@ -122,11 +126,11 @@ class TensorOdometry:
             o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth[..., None],
                                                                  dtype=np.float32))))
 
-    def relative(self, source, target) -> np.ndarray | None:
+    def relative(self, source, target, init: np.ndarray) -> np.ndarray | None:
         try:
             res = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-                source, target, self.K, self.init, depth_scale=1.0, depth_max=self.depth_max,
-                method=self.method)
+                source, target, self.K, o3c.Tensor(init, o3c.float64), depth_scale=1.0,
+                depth_max=self.depth_max, method=self.method)
         except RuntimeError:
             return None
         return res.transformation.numpy()
@@ -135,19 +139,23 @@ class TensorOdometry:
 class FrameToFrame:
     """Chains an odometry's relative motions into camera-to-world poses."""
 
-    def __init__(self, odometry):
+    def __init__(self, odometry, velocity: bool):
         self.odometry = odometry
-        self.prev = None
+        self.velocity = velocity
+        self.prev: object | None = None  # the previous frame, as the odometry takes it
         self.pose = np.eye(4)
+        self.motion = np.eye(4)  # the last accepted relative motion
 
     def track(self, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, bool]:
         cur = self.odometry.image(rgb, depth)
         failed = False
         if self.prev is not None:
-            T = self.odometry.relative(cur, self.prev)  # camera i -> camera i-1
+            guess = self.motion if self.velocity else np.eye(4)
+            T = self.odometry.relative(cur, self.prev, guess)  # camera i -> camera i-1
             failed = T is None or not _finite(T)
             if not failed:
                 self.pose = self.pose @ T
+                self.motion = T
         self.prev = cur
         return self.pose.copy(), failed
 
@@ -195,17 +203,20 @@ def tracker(mode: str, cam: Camera):
     """A fresh tracker of ``mode`` (one of :data:`MODES`): ``track(rgb, depth) -> (pose,
     failed)`` for each frame in order."""
     method = o3d.t.pipelines.odometry.Method
-    makers: dict[str, Callable] = {
-        "legacy-color": lambda: FrameToFrame(LegacyOdometry(cam, hybrid=False)),
-        "legacy-hybrid": lambda: FrameToFrame(LegacyOdometry(cam, hybrid=True)),
-        "t-point2plane": lambda: FrameToFrame(TensorOdometry(cam, method.PointToPlane)),
-        "t-intensity": lambda: FrameToFrame(TensorOdometry(cam, method.Intensity)),
-        "t-hybrid": lambda: FrameToFrame(TensorOdometry(cam, method.Hybrid)),
-        "t-dense-slam": lambda: DenseSlam(cam),
+    odometries: dict[str, Callable] = {
+        "legacy-color": lambda: LegacyOdometry(cam, hybrid=False),
+        "legacy-hybrid": lambda: LegacyOdometry(cam, hybrid=True),
+        "t-point2plane": lambda: TensorOdometry(cam, method.PointToPlane),
+        "t-intensity": lambda: TensorOdometry(cam, method.Intensity),
+        "t-hybrid": lambda: TensorOdometry(cam, method.Hybrid),
     }
-    if mode not in makers:
+    if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; the modes are {', '.join(MODES)}")
-    return makers[mode]()
+    if cam.init not in INITS:
+        raise ValueError(f"unknown init {cam.init!r}; one of {', '.join(INITS)}")
+    if mode == "t-dense-slam":
+        return DenseSlam(cam)
+    return FrameToFrame(odometries[mode](), velocity=cam.init == "velocity")
 
 
 def run_mode(mode: str, cam: Camera, frames: Iterable, total: int, label: str = "",

@@ -11,7 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
 
 import bench_peers
-from o3d_peers import MODES, Camera, run_mode
+from o3d_peers import MODES, Camera, run_mode, tracker
 
 from pipeline.io.mcap_io import ScanReader
 from pipeline.recipes import load_recipe
@@ -39,11 +39,18 @@ def scan(tmp_path_factory) -> Workspace:
     return ws
 
 
-@pytest.mark.parametrize("mode", MODES)
-def test_every_mode_tracks_the_scene(scan, mode):
+VELOCITY = [m for m in MODES if m not in ("t-dense-slam", "legacy-color")]
+"""The modes checked with the constant-velocity guess too: dense SLAM takes none, and the legacy
+colour term, started from the previous motion, returns a 15 m jump marked successful on frame 6
+of this scene (and keeps it: the guess carries it on)."""
+
+
+@pytest.mark.parametrize(("mode", "init"), [(m, "identity") for m in MODES]
+                         + [(m, "velocity") for m in VELOCITY])
+def test_every_mode_tracks_the_scene(scan, mode, init):
     reader = ScanReader(scan.artifact("ingest", "scan"))
     gt = reader.gt_poses()
-    cam = Camera(reader.info.K, reader.info.width, reader.info.height)
+    cam = Camera(reader.info.K, reader.info.width, reader.info.height, init=init)
     run = run_mode(mode, cam, iter(reader), len(reader))
     assert run.failures == 0 and run.indices == list(range(12)) and run.seconds > 0
     row = bench_peers.score(run, gt, EvalConfig())
@@ -83,3 +90,11 @@ def test_an_absent_recording_is_skipped_with_a_reason(tmp_path):
     res = json.loads(next(tmp_path.glob("peers-*.json")).read_text())
     assert res["results"] == [{"case": "nowhere", "skipped": res["results"][0]["skipped"]}]
     assert "not present" in res["results"][0]["skipped"]
+
+
+def test_an_unknown_mode_or_init_is_an_error():
+    cam = Camera(np.eye(3), 8, 8)
+    with pytest.raises(ValueError, match="unknown mode"):
+        tracker("icp", cam)
+    with pytest.raises(ValueError, match="unknown init"):
+        tracker("t-hybrid", Camera(np.eye(3), 8, 8, init="zero"))
