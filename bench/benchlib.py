@@ -177,7 +177,9 @@ def result_file(base: Path, ext: str) -> Path:
     return base.with_name(base.name + ext)
 
 
-def _parser(doc: str) -> argparse.ArgumentParser:
+def bench_parser(doc: str, split: bool = False) -> argparse.ArgumentParser:
+    """The options every benchmark shares (a benchmark may add its own); ``split``: the
+    held-out protocol's ``--split`` too."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="60 frames at 320x240")
     ap.add_argument("--case", action="append", help="run only these cases (repeatable)")
@@ -189,6 +191,8 @@ def _parser(doc: str) -> argparse.ArgumentParser:
                          "and a mean +- std row follows; a single run's ATE varies by about "
                          "0.1 cm between seeds on the 300-frame scenes. With --split: only the "
                          "split's runs with these run seeds")
+    if not split:
+        return ap
     ap.add_argument("--split", choices=list(SPLITS), default=None,
                     help="run the generated cases on a split's scenes (one run each, a mean +- "
                          "std row after them; real-data cases run once): "
@@ -224,12 +228,28 @@ def case_runs(case: dict, split: Split | None, runs: tuple,
     return [(case, seed, None) for seed in each]
 
 
+def write_results(out: Path, prefix: str, benchmark: str, tag: str, rows: list[dict],
+                  table: Callable[[list[dict]], str], **extra) -> Path:
+    """Write ``<prefix><date>-<host><tag>.json`` (the rows, with ``extra`` fields) and ``.md``
+    (``table(rows)``) into ``out``; return the common base path."""
+    stamp = time.strftime("%Y-%m-%d")
+    out.mkdir(parents=True, exist_ok=True)
+    base = out / f"{prefix}{stamp}-{platform.node()}{tag}"
+    report = {"benchmark": benchmark, "date": stamp, "host": platform.node(), **extra,
+              "results": rows}
+    result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
+    result_file(base, ".md").write_text(table(rows))
+    print(table(rows))
+    print(f"written to {base}.json / .md")
+    return base
+
+
 def bench_main(doc: str, benchmark: str, prefix: str,
                run_case: Callable[[str, dict, list, Path, Path], dict],
                table: Callable[[list[dict]], str]) -> int:
     """Parse the shared options, run the chosen cases and write ``<prefix><date>-<host>.json``
     and ``.md`` into the results folder."""
-    ap = _parser(doc)
+    ap = bench_parser(doc, split=True)
     args = ap.parse_args()
     split, split_runs = _split_runs(ap, args)
     all_cases = cases(args.quick)
@@ -254,19 +274,12 @@ def bench_main(doc: str, benchmark: str, prefix: str,
             print(json.dumps(rows[-1]), flush=True)
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
-    stamp = time.strftime("%Y-%m-%d")
     tag = result_tag(args.quick, args.case or [], args.seeds or [], args.sets, args.split)
-    args.out.mkdir(parents=True, exist_ok=True)
-    base = args.out / f"{prefix}{stamp}-{platform.node()}{tag}"
-    report = {"benchmark": benchmark, "date": stamp, "host": platform.node(),
-              "quick": args.quick, "results": rows}
-    text = table(rows)
+    extra: dict = {"quick": args.quick}
+    note = ""
     if split is not None:
-        report["split"] = {"name": split.name, "family": split.family, "tuning": split.tuning,
-                           "runs": [list(r) for r in split_runs], "about": split.about}
-        text = split_note(split, split_runs) + text
-    result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
-    result_file(base, ".md").write_text(text)
-    print(text)
-    print(f"written to {base}.json / .md")
+        extra["split"] = {"name": split.name, "family": split.family, "tuning": split.tuning,
+                          "runs": [list(r) for r in split_runs], "about": split.about}
+        note = split_note(split, split_runs)
+    write_results(args.out, prefix, benchmark, tag, rows, lambda r: note + table(r), **extra)
     return 0
