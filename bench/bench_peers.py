@@ -1,13 +1,13 @@
 """Open3D peer benchmark (`make bench-peers`): Open3D's own RGB-D odometry and dense SLAM on
 the frames the pipeline sees, with the pipeline's ATE protocol.
 
-For each case the recording is ingested with the pipeline's own ingest stage (into
-``bench/work/peers/``), so the frames, their association and the ground truth are those of the
+For each case the recording is ingested with the pipeline's own ingest stage (into ``work/peers/``
+beside this script), so the frames, their association and the ground truth are those of the
 pipeline's benchmarks; every Open3D mode (``bench/o3d_peers.py``) then tracks all of the scan's
 frames on the CPU, and its trajectory is scored like the eval stage scores ours: ATE RMSE after
-timestamp association and the recipe's alignment (``eval.align``, rigid SE(3) by default),
-against the frames that carry a ground-truth pose. Per mode: ATE RMSE and max (cm), failed
-frames, the seconds spent in Open3D's work (reading the scan left out) and frames per second.
+timestamp association and the recipe's alignment (``eval.align``, rigid SE(3) by default), against
+the frames that carry a ground-truth pose. Per mode: ATE RMSE and max (cm), failed frames, the
+seconds spent in Open3D's work (reading the scan left out) and frames per second.
 Results go to ``bench/results/peers-<date>-<host>.json`` and a Markdown table beside it.
 
 Cases: ``tum-rpy`` (TUM fr1/rpy from ``../shared/data``, skipped when absent), and ``noisy`` and
