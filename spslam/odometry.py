@@ -14,7 +14,6 @@ open3d runs on the CPU: the images go to the host for it, whatever the SLAM devi
 from __future__ import annotations
 
 import numpy as np
-import torch
 from torch import Tensor
 
 __all__ = ["OdometryUnavailable", "require_open3d", "rgbd_odometry"]
@@ -89,13 +88,3 @@ def rgbd_odometry(prev_rgb: Tensor, prev_depth: Tensor, rgb: Tensor, depth: Tens
     if not ok or not np.isfinite(T).all():
         return None
     return T
-
-
-def pose_from_odometry(prev_pose: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """The current camera-to-world (4, 4) from the previous one and :func:`rgbd_odometry`'s
-    motion."""
-    return np.asarray(prev_pose, dtype=np.float64) @ T
-
-
-def as_numpy64(T: Tensor) -> np.ndarray:
-    return T.detach().cpu().to(torch.float64).numpy()
