@@ -18,13 +18,16 @@ recordings run once. ``--source DIR --recipe R`` runs on any recording the pipel
 
 Depth enters Open3D as float32 metres with ``depth_scale = 1.0``, clipped at ``--depth-max``
 (4 m by default: 99 % of fr1/rpy's valid depth and all of the generated scenes' lie within it;
-Open3D's own defaults are 4 m for the legacy odometry and 3 m for the tensor API).
+Open3D's own defaults are 4 m for the legacy odometry and 3 m for the tensor API). The
+frame-to-frame modes start each frame from the identity, as Open3D's reconstruction system does;
+``--init velocity`` starts them from the previous frame's motion instead.
 
 Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by several times.
 
     python bench/bench_peers.py --case tum-rpy                 # all frames, every mode
     python bench/bench_peers.py --case noisy --seeds 0,1,2 --frames 100
     python bench/bench_peers.py --modes legacy-hybrid,t-dense-slam
+    python bench/bench_peers.py --case tum-rpy --init velocity --modes legacy-hybrid,t-hybrid
 """
 
 from __future__ import annotations

@@ -58,8 +58,8 @@ DENSE_SLAM = {"voxel_size": 0.0058, "block_resolution": 16, "block_count": 40000
 
 @dataclass(frozen=True)
 class Camera:
-    """The scan's pinhole camera: (3, 3) ``K`` in pixels, image size, and the depth range the
-    peer uses (metres)."""
+    """The scan's pinhole camera ((3, 3) ``K`` in pixels, image size) and how the peer runs on
+    it: the depth cut (metres) and the frame-to-frame modes' initial guess."""
 
     K: np.ndarray
     width: int
