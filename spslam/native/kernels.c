@@ -65,6 +65,7 @@ void voxel_find_##S(const T *pts, int64_t lo, int64_t hi, double voxel_size,    
                     const int64_t *blocks, const int64_t *block_rows, int64_t nblocks,             \
                     const int32_t *slots, int64_t *out) {                                          \
     const T vs = (T)voxel_size, lim = (T)(COORD_LIMIT - 2);                                        \
+    int64_t last_key = -1, last_pos = -1; /* packed keys are non-negative */                       \
     for (int64_t n = lo; n < hi; n++) {                                                            \
         T g[3];                                                                                    \
         int ok = 1;                                                                                \
@@ -77,7 +78,11 @@ void voxel_find_##S(const T *pts, int64_t lo, int64_t hi, double voxel_size,    
         int64_t b[3];                                                                              \
         for (int a = 0; a < 3; a++) b[a] = (int64_t)floor(g[a]);                                   \
         int64_t key = pack_key(b[0] >> BLOCK_SHIFT, b[1] >> BLOCK_SHIFT, b[2] >> BLOCK_SHIFT);     \
-        int64_t pos = find_sorted(blocks, nblocks, key);                                           \
+        if (key != last_key) { /* samples along a ray mostly stay in one block */                  \
+            last_key = key;                                                                        \
+            last_pos = find_sorted(blocks, nblocks, key);                                          \
+        }                                                                                          \
+        int64_t pos = last_pos;                                                                    \
         if (pos < 0) continue;                                                                     \
         int64_t cell = ((b[0] & BLOCK_MASK) * 8 + (b[1] & BLOCK_MASK)) * 8 + (b[2] & BLOCK_MASK);  \
         out[n] = (int64_t)slots[block_rows[pos] * CELLS + cell];                                   \

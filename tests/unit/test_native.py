@@ -75,6 +75,48 @@ def test_volume_query_and_gradients_equal_the_torch_path():
     assert (gp[~valid] == 0).all()
 
 
+def test_voxel_find_along_rays_equals_the_block_index():
+    """Consecutive samples of a ray share a block (the search remembers the last one), then
+    cross into the next, leave the band and come back."""
+    vol = _volume()
+    t = torch.linspace(0.0, 1.0, 400)[:, None]
+    ends = torch.tensor([[[-0.3, -0.25, 0.2], [0.3, 0.3, 0.6]],
+                         [[0.25, -0.2, 0.5], [-0.25, 0.25, 0.3]],
+                         [[0.0, 0.0, 0.0], [0.0, 0.05, 0.8]]])
+    p = torch.cat([a + t * (b - a) for a, b in ends])
+    with native.use(False):
+        _, _, valid_ref = vol.query_valid(p)
+    pos = vol._voxel_index().find_points(p, vol.voxel_size)
+    assert torch.equal(pos >= 0, valid_ref)
+    assert valid_ref.sum() > 50 and (~valid_ref).sum() > 50
+
+
+@pytest.mark.parametrize("need", ["points", "table"])
+def test_one_sided_gradients_equal_the_torch_path(need):
+    """Tracking differentiates the points only (a frozen field), a fixed-pose mapping the tables
+    only; each equals the torch path's gradient."""
+    vol, tp = _volume(), _triplane()
+    p = _points(5000)
+    p[4] = p[5]  # on a plane vertex grid_sample's one-sided derivative is another choice
+    out = []
+    for fused in (True, False):
+        q = p.clone().requires_grad_(need == "points")
+        vol.embeddings.requires_grad_(need == "table")
+        tp.features.requires_grad_(need == "table")
+        vol.embeddings.grad, tp.features.grad = None, None
+        with native.use(fused):
+            feat, idx, _ = vol.query_valid(q)
+            col = tp.query(q)
+            (feat.sin().sum() + (col * col).sum()).backward()
+        out.append(q.grad if need == "points" else
+                   torch.cat([vol.embeddings.grad.reshape(-1), tp.features.grad.reshape(-1)]))
+    vol.embeddings.requires_grad_(True)
+    tp.features.requires_grad_(True)
+    assert out[0].abs().sum() > 0
+    # float32 rounding of sums whose terms reach the gradient's largest magnitude
+    assert torch.allclose(out[0], out[1], rtol=1e-4, atol=1e-5 * float(out[1].abs().max()))
+
+
 def test_volume_gradcheck_float64():
     vol = _volume(torch.float64)
     p = _points(40, torch.float64)[5:]  # finite points; gradcheck perturbs them by 1e-6
