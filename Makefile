@@ -52,9 +52,10 @@ bench-pipeline:
 	$(BIN)/python bench/bench_pipeline.py --split $(BENCH_SPLIT)
 
 # Open3D's own RGB-D odometry (legacy and tensor API) and dense SLAM on the frames the pipeline
-# sees (TUM fr1/rpy when present, the generated clean and noisy scenes), scored like eval scores ours
+# sees (TUM fr1/rpy when present, the generated clean and noisy scenes of the same split as
+# bench-pipeline), scored like eval scores ours
 bench-peers:
-	$(BIN)/python bench/bench_peers.py
+	$(BIN)/python bench/bench_peers.py --split $(BENCH_SPLIT)
 
 bench-priors:
 	PYTHONPATH=. $(BIN)/python bench/bench_priors.py

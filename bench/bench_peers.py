@@ -12,9 +12,11 @@ Results go to ``bench/results/peers-<date>-<host>.json`` and a Markdown table be
 
 Cases: ``tum-rpy`` (TUM fr1/rpy from ``../shared/data``, skipped when absent), and ``noisy`` and
 ``clean``, the generated 300-frame 640x480 scenes of ``bench/bench_pipeline.py`` (the same cache
-under ``bench/cache/``). ``--seeds`` picks the generated scenes' seeds (Open3D draws no random
-numbers, so a seed is a scene, not a rerun; seed 0 is the pipeline benchmark's scene); real
-recordings run once. ``--source DIR --recipe R`` runs on any recording the pipeline reads.
+under ``bench/cache/``). ``--split`` runs them on a split's scenes (``benchlib.SPLITS``;
+`make bench` gives the pipeline benchmark's split, so both tables are on the same scenes);
+without it ``--seeds`` picks default-family scenes by seed (Open3D draws no random numbers, so a
+seed is a scene, not a rerun; seed 0 is the ``tune`` split's scene); real recordings run once.
+``--source DIR --recipe R`` runs on any recording the pipeline reads.
 
 Depth enters Open3D as float32 metres with ``depth_scale = 1.0``, clipped at ``--depth-max``
 (4 m by default: 99 % of fr1/rpy's valid depth and all of the generated scenes' lie within it;
@@ -25,6 +27,7 @@ frame-to-frame modes start each frame from the identity, as Open3D's reconstruct
 Run on a quiet machine: two multi-threaded jobs at once on 2 cores slow each by several times.
 
     python bench/bench_peers.py --case tum-rpy                 # all frames, every mode
+    python bench/bench_peers.py --split report --case noisy    # the held-out generated scenes
     python bench/bench_peers.py --case noisy --seeds 0,1,2 --frames 100
     python bench/bench_peers.py --modes legacy-hybrid,t-dense-slam
     python bench/bench_peers.py --case tum-rpy --init velocity --modes legacy-hybrid,t-hybrid
@@ -47,7 +50,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np
 import open3d as o3d
-from benchlib import HERE, bench_parser, cases, ingested, result_tag, summarise, write_results
+from benchlib import (
+    HERE,
+    _split_runs,
+    bench_parser,
+    cases,
+    ingested,
+    result_tag,
+    split_note,
+    summarise,
+    write_results,
+)
 from o3d_peers import DENSE_SLAM, INITS, MODES, Camera, PeerRun, run_mode
 
 from pipeline.io.mcap_io import ScanReader
@@ -56,7 +69,7 @@ from spslam.config import EvalConfig
 from spslam.traj_metrics import ate
 
 DEFAULT_CASES = ("tum-rpy", "noisy", "clean")
-COLUMNS = [("case", "case"), ("seed", "seed"), ("mode", "mode"), ("frames", "frames"),
+COLUMNS = [("case", "case"), ("scene", "scene"), ("mode", "mode"), ("frames", "frames"),
            ("ATE cm", "ate_rmse_cm"), ("ATE sd", "ate_rmse_cm_std"), ("ATE max cm", "ate_max_cm"),
            ("failures", "failures"), ("fps", "fps")]
 
@@ -102,21 +115,23 @@ def measure(ws: Workspace, o: EvalConfig, modes: list[str], depth_max: float,
 
 def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path,
              modes: list[str], depth_max: float, seed: int | None = None,
-             init: str = "identity") -> list[dict]:
-    """The case ingested into ``work`` (a generated one with its scene seed ``seed``), then every
+             init: str = "identity", family: str = "default") -> list[dict]:
+    """The case ingested into ``work`` (a generated one: scene ``seed`` of ``family``), then every
     mode over it; one row per mode, or one ``skipped`` row when its recording is absent."""
-    head: dict = {"case": name} if seed is None else {"case": name, "seed": seed}
+    head: dict = {"case": name}
     key = name
     if seed is not None and "synth" in case:
-        case = {**case, "synth": dataclasses.replace(case["synth"], seed=seed)}
-        key = name if seed == 0 else f"{name}-seed{seed}"  # seed 0: the pipeline bench's cache
+        case = {**case, "synth": dataclasses.replace(case["synth"], family=family, seed=seed)}
+        head["scene"] = f"{family}/{seed}"
+        if (family, seed) != ("default", 0):  # the pipeline bench's default scene keeps its name
+            key = f"{name}-{'' if family == 'default' else family}seed{seed}"
     got = ingested(key, case, sets, cache, work)
     if got is None:
         why = f"recording not present at {os.path.relpath(case['source'], HERE.parent)}"
         print(f"peers: {name}: skipped: {why}", file=sys.stderr, flush=True)
         return [{**head, "skipped": why}]
     ws, cfg = got
-    label = f"{name}{'' if seed is None else f' seed {seed}'}: "
+    label = f"{name} {head['scene']}: " if "scene" in head else f"{name}: "
     return [{**head, **row} for row in measure(ws, cfg.eval, modes, depth_max, label, init)]
 
 
@@ -130,10 +145,11 @@ def mode_means(name: str, runs: list[dict], modes: list[str]) -> list[dict]:
     return out
 
 
-def table(rows: list[dict], settings: dict) -> str:
-    """The Markdown results: the settings, then one row per case, seed and mode."""
-    out = [f"Open3D {settings['open3d']} peer on the CPU; depth float32 metres, depth_scale 1.0, "
-           f"depth_max {settings['depth_max_m']} m; frame-to-frame initial guess: "
+def table(rows: list[dict], settings: dict, note: str = "") -> str:
+    """The Markdown results: the split's note, the settings, then one row per case, scene and
+    mode."""
+    out = [f"{note}Open3D {settings['open3d']} peer on the CPU; depth float32 metres, "
+           f"depth_scale 1.0, depth_max {settings['depth_max_m']} m; frame-to-frame initial guess: "
            f"{settings['init']}; ATE: {settings['ate']}; fps: "
            f"{settings['timing']}; dense SLAM: {settings['dense_slam']}.", "",
            "| " + " | ".join(h for h, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
@@ -147,7 +163,7 @@ def table(rows: list[dict], settings: dict) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = bench_parser(__doc__)
+    ap = bench_parser(__doc__, split=True)
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
     ap.add_argument("--modes", default=",".join(MODES),
                     help=f"comma-separated modes (default all: {','.join(MODES)})")
@@ -183,16 +199,22 @@ def _options(args) -> tuple[dict, list[str], list[str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    ap = _parser()
+    args = ap.parse_args(argv)
     chosen, modes, sets = _options(args)
+    split, split_runs = _split_runs(ap, args)
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     rows = []
     for name, case in chosen.items():
-        seeds = args.seeds if args.seeds and "synth" in case else [None]
+        scenes: list[tuple[str, int | None]] = [("default", None)]
+        if "synth" in case and split is not None:
+            scenes = [(split.family, scene) for scene, _ in split_runs]
+        elif "synth" in case and args.seeds:
+            scenes = [("default", seed) for seed in args.seeds]
         runs = []
-        for seed in seeds:
+        for family, seed in scenes:
             runs += run_case(name, case, sets, args.cache, args.work, modes, args.depth_max, seed,
-                             args.init)
+                             args.init, family)
         rows += runs + mode_means(name, runs, modes)
     if not args.keep:
         shutil.rmtree(args.work, ignore_errors=True)
@@ -208,9 +230,10 @@ def main(argv: list[str] | None = None) -> int:
     extra += [] if args.depth_max == 4.0 else [f"depthmax{args.depth_max}"]
     extra += [] if args.init == "identity" else [f"init{args.init}"]
     tag = result_tag(args.quick, list(chosen) if args.case or args.source else [],
-                     args.seeds or [], [*args.sets, *extra])
-    write_results(args.out, "peers-", "peers", tag, rows, lambda r: table(r, settings),
-                  quick=args.quick, started_utc=started,
+                     args.seeds or [], [*args.sets, *extra], split.name if split else None)
+    note = split_note(split, split_runs) if split is not None else ""
+    write_results(args.out, "peers-", "peers", tag, rows, lambda r: table(r, settings, note),
+                  quick=args.quick, split=split.name if split else None, started_utc=started,
                   finished_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                   settings=settings)
     print(json.dumps({"rows": len(rows)}), file=sys.stderr)

@@ -98,3 +98,34 @@ def test_an_unknown_mode_or_init_is_an_error():
         tracker("icp", cam)
     with pytest.raises(ValueError, match="unknown init"):
         tracker("t-hybrid", Camera(np.eye(3), 8, 8, init="zero"))
+
+
+def test_a_split_runs_its_scenes(tmp_path, monkeypatch):
+    """``--split report`` asks for the split's wide-family scenes (narrowed by ``--seeds``, the
+    split's run seeds), the way the pipeline benchmark does, and says so in the Markdown."""
+    asked = []
+
+    def fake(name, case, sets, cache, work, modes, depth_max, seed=None, init="identity",
+             family="default"):
+        asked.append((name, family, seed))
+        return [{"case": name, "scene": f"{family}/{seed}", "mode": m, "frames": 3,
+                 "ate_rmse_cm": 0.5 + seed / 1000, "failures": 0} for m in modes]
+
+    monkeypatch.setattr(bench_peers, "run_case", fake)
+    out = tmp_path / "results"
+    assert bench_peers.main(["--split", "report", "--case", "noisy", "--modes", "legacy-hybrid",
+                             "--out", str(out), "--work", str(tmp_path / "w")]) == 0
+    assert asked == [("noisy", "wide", 100), ("noisy", "wide", 101), ("noisy", "wide", 102)]
+    md = next(out.glob("peers-*-report-noisy-*.md")).read_text()
+    assert md.startswith("Split `report`") and "Settings were not chosen on these scenes." in md
+    assert "| noisy | wide/101 | legacy-hybrid |" in md
+    assert "| noisy (mean of 3) |" in md
+    asked.clear()
+    assert bench_peers.main(["--split", "report", "--seeds", "101", "--case", "clean",
+                             "--modes", "legacy-hybrid", "--out", str(out),
+                             "--work", str(tmp_path / "w")]) == 0
+    assert asked == [("clean", "wide", 101)]
+    asked.clear()
+    assert bench_peers.main(["--seeds", "3", "--case", "clean", "--modes", "legacy-hybrid",
+                             "--out", str(out), "--work", str(tmp_path / "w")]) == 0
+    assert asked == [("clean", "default", 3)]
