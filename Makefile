@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
 .PHONY: install sysdeps test lint demo bench bench-quick bench-ingest bench-slam bench-pipeline \
-	bench-priors bench-ba-floor bench-peers bench-gpu gpu-wheels pretrain-encoder clean
+	bench-priors bench-ba-floor bench-frame1 bench-peers bench-gpu gpu-wheels pretrain-encoder clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -62,6 +62,11 @@ bench-priors:
 
 bench-ba-floor:
 	$(BIN)/python bench/bench_ba_floor.py --case clean --seeds 0,1,2
+
+# frame 1 against its true pose relative to frame 0, as tracked and in the final trajectory,
+# with the base recipe on the tuning split's generated scenes (60 frames at 320x240)
+bench-frame1:
+	$(BIN)/python bench/bench_frame1.py --quick --split tune
 
 # Retrain the shipped point-encoder weights from their recipe (deterministic on the CPU).
 pretrain-encoder:
