@@ -84,9 +84,11 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
     wall = time.perf_counter() - t0
     est = loop.poses_matrix().cpu().numpy().astype(np.float64)
     err = ate(np.array(stamps), est, np.array(stamps), np.stack(gts))
+    sim = ate(np.array(stamps), est, np.array(stamps), np.stack(gts), align="sim3")
     return {
         "case": name, "recipe": case["recipe"], "overrides": sets, "frames": len(stamps),
         "ate_rmse_cm": round(err.rmse * 100, 3), "ate_max_cm": round(err.max * 100, 3),
+        "ate_sim3_cm": round(sim.rmse * 100, 3), "sim3_scale": round(sim.scale, 5),
         "curve_cm": curve, "wall_s": round(wall, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
@@ -94,7 +96,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
 
 def _table(rows: list[dict]) -> str:
     cols = ["case", "seed", "overrides", "frames", "ate_rmse_cm", "ate_rmse_cm_std",
-            "ate_max_cm", "curve_cm", "wall_s"]
+            "ate_max_cm", "ate_sim3_cm", "sim3_scale", "curve_cm", "wall_s"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         cells = []

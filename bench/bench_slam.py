@@ -1,7 +1,8 @@
 """SLAM benchmark: accuracy and speed of the slam stage on generated scenes (and real data).
 
 For each case: generate the scene (cached under ``bench/cache/``), ingest it, run the slam stage
-with the recipe's settings, and measure ATE RMSE against the ground truth (rigid SE(3) alignment),
+with the recipe's settings, and measure ATE RMSE against the ground truth (rigid SE(3) alignment;
+also after a similarity alignment, with its scale: a stretched or shrunk path shows there),
 frames per second over the run, tracking / mapping ms per iteration, peak RSS and model size.
 Results go to ``bench/results/slam-<date>-<host>.json`` and a Markdown table beside it.
 
@@ -44,11 +45,14 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
           if f.pose_gt is not None]
     import numpy as np
 
-    err = ate(t_est, p_est, np.array([g[0] for g in gt]), np.stack([g[1] for g in gt]))
+    t_gt, p_gt = np.array([g[0] for g in gt]), np.stack([g[1] for g in gt])
+    err = ate(t_est, p_est, t_gt, p_gt)
+    sim = ate(t_est, p_est, t_gt, p_gt, align="sim3")  # a stretched or shrunk path shows here
     s = res.summary
     return {
         "case": name, "recipe": case["recipe"], "overrides": sets, "frames": res.frames,
         "ate_rmse_cm": round(err.rmse * 100, 3), "ate_max_cm": round(err.max * 100, 3),
+        "ate_sim3_cm": round(sim.rmse * 100, 3), "sim3_scale": round(sim.scale, 5),
         "fps": round(res.frames / wall, 3), "wall_s": round(wall, 1),
         "track_ms_per_iter": s.get("track_ms_per_iter"),
         "map_ms_per_iter": s.get("map_ms_per_iter"),
@@ -62,7 +66,8 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
 
 
 def _table(rows: list[dict]) -> str:
-    cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "fps", "steady_fps",
+    cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "ate_sim3_cm",
+            "sim3_scale", "fps", "steady_fps",
             "track_ms_per_iter", "map_ms_per_iter", "voxels", "model_mb", "model_volume_mb",
             "model_triplane_mb", "peak_rss_mb"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
