@@ -52,12 +52,12 @@ import numpy as np
 import open3d as o3d
 from benchlib import (
     HERE,
-    _split_runs,
     bench_parser,
     cases,
     ingested,
     result_tag,
     split_note,
+    split_runs_of,
     summarise,
     write_results,
 )
@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = _parser()
     args = ap.parse_args(argv)
     chosen, modes, sets = _options(args)
-    split, split_runs = _split_runs(ap, args)
+    split, split_runs = split_runs_of(ap, args)
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     rows = []
     for name, case in chosen.items():

@@ -200,7 +200,7 @@ def bench_parser(doc: str, split: bool = False) -> argparse.ArgumentParser:
     return ap
 
 
-def _split_runs(ap: argparse.ArgumentParser, args) -> tuple[Split | None, tuple]:
+def split_runs_of(ap: argparse.ArgumentParser, args) -> tuple[Split | None, tuple]:
     """The split asked for and its (scene seed, run seed) runs, narrowed by ``--seeds``."""
     if args.split is None:
         return None, ()
@@ -251,7 +251,7 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     and ``.md`` into the results folder."""
     ap = bench_parser(doc, split=True)
     args = ap.parse_args()
-    split, split_runs = _split_runs(ap, args)
+    split, split_runs = split_runs_of(ap, args)
     all_cases = cases(args.quick)
     names = args.case or list(all_cases)
     work = HERE / "work" / benchmark
