@@ -19,6 +19,7 @@ degrees.
 
 from __future__ import annotations
 
+import itertools
 import sys
 import warnings
 from pathlib import Path
@@ -58,9 +59,7 @@ def as_tracked(reader: ScanReader, cfg) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         loop = SpSlam(cfg, K, reader.info.width, reader.info.height)
-    for f in reader.iter_frames(0):
-        if f.index > 1:
-            break
+    for f in itertools.islice(reader.iter_frames(0), 2):
         loop.step(torch.from_numpy(f.rgb.copy()), torch.from_numpy(f.depth.copy()))
     poses = loop.poses_matrix().cpu().numpy().astype(np.float64)
     return np.linalg.inv(poses[0]) @ poses[1]
@@ -73,8 +72,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
     ws, cfg = got
     setup_torch(cfg)
     reader = ScanReader(ws.artifact("ingest", "scan"))
-    frames = [f for f in reader.iter_frames(0) if f.index < 2]
-    gt = [f.pose_gt for f in frames if f.pose_gt is not None]
+    gt = [f.pose_gt for f in itertools.islice(reader.iter_frames(0), 2) if f.pose_gt is not None]
     if len(gt) < 2:
         return {"case": name, "skipped": "frames 0 and 1 need ground-truth poses"}
     tracked = as_tracked(reader, cfg)
