@@ -259,10 +259,10 @@ class SpSlam:
         return tc.odometry != "none" or tc.recover_ratio > 0
 
     def _keep_reference(self, k: int, rgb: Tensor, depth: Tensor) -> None:
-        """Keep frame k's images as the next frame's odometry reference (when odometry is on)."""
+        """Keep frame k's images as the next frame's odometry reference (when odometry is on),
+        where they are: odometry reads them to the host only when it runs."""
         if self._uses_odometry():
-            self.reference = {"frame": k, "rgb": rgb.detach().cpu().clone(),
-                              "depth": depth.detach().cpu().clone()}
+            self.reference = {"frame": k, "rgb": rgb.detach(), "depth": depth.detach()}
 
     def _odometry_start(self, rgb: Tensor, depth: Tensor, init: Tensor) -> Tensor:
         """The tracking start from RGB-D odometry against the last tracked frame with depth,
@@ -335,7 +335,8 @@ class SpSlam:
             "keyframes": list(self.keyframes),
             "skipped": list(self.skipped),
             "recovered": list(self.recovered),
-            "reference": None if self.reference is None else dict(self.reference),
+            "reference": None if self.reference is None else
+            {k: v.cpu().clone() if torch.is_tensor(v) else v for k, v in self.reference.items()},
             "rng": self.gen.get_state(),
             "stats": [vars(s).copy() for s in self.stats],
             "timers": self.timers.state_dict(),
@@ -350,7 +351,9 @@ class SpSlam:
         self.keyframes = list(state["keyframes"])
         self.skipped = list(state.get("skipped", []))
         self.recovered = list(state.get("recovered", []))
-        self.reference = state.get("reference")
+        ref = state.get("reference")
+        self.reference = None if ref is None else \
+            {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in ref.items()}
         self.gen.set_state(state["rng"])
         self.stats = [FrameStats(**s) for s in state["stats"]]
         self.timers.load_state_dict(state.get("timers", {}))
