@@ -68,6 +68,17 @@ class VolumeConfig(Checked):
     sample within tr of the observed depth D lies within tr * |d| of the observed point (|d| the
     ray direction's length with camera z = 1, up to about 1.5 at wide-angle image corners), so
     ceil(1.5 * tr / voxel_size) = 3 makes every such sample find all 8 corners of its voxel."""
+    band_init: Literal["zero", "projective"] = "projective"
+    """The code of a band corner (allocated by the dilation, never encoded). 'zero': a zero
+    embedding, which the pretrained decoder reads as a surface nearby (TSDF about -0.2), so
+    until mapping has fitted it the band is full of surfaces that are not there. 'projective'
+    (default, not in the paper): the first frame that sees the corner in front of its surface
+    (or within tr behind it) gives it the code, among the frame's freshly encoded ones, whose
+    decoded TSDF is nearest the corner's projective TSDF ``(D - z) / tr``; a corner no frame has
+    seen that way yet is checked again for ``band_init_window`` frames. Measured: README,
+    "Defaults, measured"."""
+    band_init_window: PosInt = 30
+    """Frames for which a band corner not yet seen keeps being checked (projective band_init)."""
 
 
 @dataclass(frozen=True)
@@ -182,6 +193,24 @@ class TrackingConfig(Checked):
     i.e. frame 1, or every frame with const_velocity off), 'always' (every frame; the prediction
     is odometry's initial guess; about 0.3 s per 640x480 frame on 2 CPU cores). Where odometry
     fails the usual start is kept. Measured: README, "Defaults, measured"."""
+    odometry_scale: PosInt = 1
+    """Odometry runs on every this-many-th pixel per axis (2: about 4 times cheaper)."""
+    odometry_coverage: Fraction = 0.0
+    """Also start a frame from odometry when less than this fraction of its pixels, at the
+    predicted pose, lie on the part of the map earlier frames observed (``health.hit_stride``
+    grid): fast turns into unseen parts, where the map constrains the pose least. 0: off."""
+    odometry_trust_m: NonNeg = 0.0
+    """Where tracking started from odometry, keep the tracked pose within this distance of
+    odometry's (and ``odometry_trust_deg``), moving it back along the way between them: the
+    map cannot pull a frame further than this from what the images say. 0 (default): off."""
+    odometry_trust_deg: NonNeg = 0.15
+    """The angle of ``odometry_trust_m``'s region."""
+    observed_only: bool = True
+    """Track with the pixels whose depth point, at the start pose, lies in a voxel whose 8
+    corners earlier frames settled (encoded, or a projective band init: ``volume.band_init``;
+    fall back to all pixels where fewer than an eighth are): rays into parts the map has not
+    seen yet carry no information on the pose, only a pull towards the parts it has. False (the
+    paper): every pixel with valid depth."""
     recover_ratio: NonNeg = 3.0
     """Re-track a frame whose tracked loss exceeds this multiple of the running median
     (``health.loss_window`` frames, the ``loss_spike`` flag's rule) from the odometry start, with

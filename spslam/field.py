@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from .config import Config, LearningRates
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .gather import sync_free
+from .geometry import pose7_to_matrix
 from .triplane import Triplane
 from .volume import (
     CORNER_OFFSETS,
@@ -170,6 +171,8 @@ class SceneField(nn.Module):
         p_w, n_w = frame_points(depth.to(dev), K, T, v.min_depth, v.max_depth,
                                 e.normal_radius_px, e.pixel_stride)
         vol = self.volume
+        if v.band_init == "projective":
+            vol.push_mark(v.band_init_window)
         base, _, finite = point_voxels(p_w, v.voxel_size)
         finite &= torch.isfinite(n_w).all(-1)
         p_w, n_w, base = p_w[finite], n_w[finite], base[finite]
@@ -198,6 +201,8 @@ class SceneField(nn.Module):
         std = e.init_std if e.init == "normal" else 0.0
         n_new += vol.allocate(band, std, generator)
         vol.banded[vol.lookup(corners[fresh])[0]] = True
+        if v.band_init == "projective" and e.init != "normal":
+            self._settle_band(depth.to(dev), K, T, keys, codes, cfg)
         # the planes cover the band of every corner the frame reached (a cube of band_voxels
         # around each): the box of the frame's voxels, widened by the band
         bmin = (ijk.min(0).values - v.band_voxels).to(torch.float64) * v.voxel_size
@@ -207,6 +212,57 @@ class SceneField(nn.Module):
             m = cfg.triplane.grow_margin
             remap = self.triplane.ensure_covers(bmin - m, bmax + m)
         return IntegrateStats(int(finite.sum()), n_enc, n_new, remap)
+
+    @torch.no_grad()
+    def _settle_band(self, depth: Tensor, K: Tensor, T: Tensor, keys: Tensor, codes: Tensor,
+                     cfg: Config) -> None:
+        """Give the band corners not yet settled that this frame sees in front of its surface
+        (or within tr behind it) the code, among ``codes`` (this frame's encoded corners, at
+        ``keys``; with fewer than 256 of them also the encoded codes of the window's rows), whose
+        decoded TSDF is nearest the corner's projective TSDF ``(D - z) / tr``. Only rows
+        appended within the last ``band_init_window`` integrations are checked."""
+        vol, v = self.volume, cfg.volume
+        start = int(vol.marks[0]) if vol.marks.numel() else 0
+        rows = start + torch.nonzero(~vol.settled[start:]).squeeze(1)
+        if rows.numel() == 0:
+            return
+        if codes.shape[0] < 256:  # few fresh codes (a view inside the band): the window's too
+            enc = start + torch.nonzero(vol.weights[start:] > 0).squeeze(1)
+            keys = torch.cat([keys.to(vol.keys), vol.keys.index_select(0, enc)])
+            codes = torch.cat([codes.to(vol.prior), vol.prior.index_select(0, enc)])
+            if codes.shape[0] == 0:
+                return
+        Tm = (pose7_to_matrix(T) if T.shape == (7,) else T).to(rows.device, torch.float64)
+        Kd = K.to(rows.device, torch.float64)
+        p = unpack_keys(vol.keys.index_select(0, rows)).to(torch.float64) * v.voxel_size
+        pc = (p - Tm[:3, 3]) @ Tm[:3, :3]  # world to camera
+        z = pc[:, 2]
+        zs = z.clamp_min(1e-9)
+        u = torch.round(Kd[0, 0] * pc[:, 0] / zs + Kd[0, 2])
+        r = torch.round(Kd[1, 1] * pc[:, 1] / zs + Kd[1, 2])
+        h, w = depth.shape
+        inside = (z > v.min_depth) & (u >= 0) & (u < w) & (r >= 0) & (r < h)
+        ui = torch.where(inside, u, torch.zeros_like(u)).long()
+        ri = torch.where(inside, r, torch.zeros_like(r)).long()
+        d = depth[ri, ui].to(torch.float64)
+        seen = inside & torch.isfinite(d) & (d > v.min_depth) & (d <= v.max_depth)
+        seen &= z <= d + v.truncation  # far behind the surface: occluded, not seen
+        codes = codes.to(vol.embeddings)
+        target = ((d - z) / v.truncation).clamp(-1.0, 1.0)[seen].to(codes.dtype)
+        rows = rows[seen]
+        if rows.numel() == 0:
+            return
+        pts = unpack_keys(keys.to(rows.device)).to(codes.dtype) * v.voxel_size
+        x = torch.cat([codes, point_features(pts, self.point_input, v.voxel_size)], dim=-1)
+        decoded, order = torch.sort(torch.tanh(self.geo_decoder(x)[:, 0]))
+        n = decoded.numel()
+        hi = torch.searchsorted(decoded, target.contiguous()).clamp_max(n - 1)
+        lo = (hi - 1).clamp_min(0)
+        pick = torch.where((target - decoded[lo]).abs() <= (decoded[hi] - target).abs(), lo, hi)
+        emb = codes[order[pick]].to(vol.embeddings)
+        vol.embeddings.data[rows] = emb
+        vol.prior[rows] = emb
+        vol.settled[rows] = True
 
     def param_groups(self, lr: LearningRates | None = None) -> list[dict]:
         """Optimiser parameter groups: embeddings, planes, decoders, with the learning rates

@@ -108,6 +108,22 @@ def map_hit(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
     return float(valid.float().mean())
 
 
+def map_seen(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
+             max_depth: float, stride: int) -> float:
+    """Like :func:`map_hit`, the fraction of the points in voxels earlier frames observed
+    (:meth:`spslam.volume.SparseVolume.encoded`: all 8 corners settled), not only allocated; NaN
+    when the volume is empty or no pixel is valid."""
+    if volume.num_voxels == 0:
+        return math.nan
+    Ks = K.detach().clone().float()
+    Ks[:2] /= stride
+    pts, _ = backproject(depth[::stride, ::stride].float(), Ks, pose.detach().float(),
+                         min_depth, max_depth)
+    if pts.shape[0] == 0:
+        return math.nan
+    return float(volume.encoded(pts.to(volume.embeddings.device)).float().mean())
+
+
 @dataclass
 class ScanVerdict:
     """The scan-level verdict (plain data through :meth:`as_dict`)."""

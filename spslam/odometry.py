@@ -43,10 +43,16 @@ def _rgbd(o3d, rgb: Tensor, depth: Tensor, max_depth: float):
         depth_trunc=float(max_depth), convert_rgb_to_intensity=True)
 
 
+def _down(img: Tensor, s: int) -> Tensor:
+    """Every s-th pixel per axis of an (H, W) or (H, W, 3) image (depth is not averaged across
+    edges or invalid pixels; open3d smooths its own pyramid)."""
+    return img[::s, ::s]
+
+
 def rgbd_odometry(prev_rgb: Tensor, prev_depth: Tensor, rgb: Tensor, depth: Tensor, K: Tensor,
                   init: np.ndarray | None = None, min_depth: float = 0.1,
                   max_depth: float = 10.0, depth_diff_max: float = 0.07,
-                  iters: tuple[int, ...] = (20, 10, 5)) -> np.ndarray | None:
+                  iters: tuple[int, ...] = (20, 10, 5), scale: int = 1) -> np.ndarray | None:
     """The motion from the current frame's camera to the previous frame's, or None on failure.
 
     Args:
@@ -55,6 +61,8 @@ def rgbd_odometry(prev_rgb: Tensor, prev_depth: Tensor, rgb: Tensor, depth: Tens
         init: (4, 4) starting guess of the same motion (identity when None).
         depth_diff_max: metres between associated depths for a pixel pair to count.
         iters: Gauss-Newton iterations per pyramid level, coarse to fine.
+        scale: run on every scale-th pixel per axis (the intrinsics scaled to match): about
+            scale^2 times cheaper.
 
     Returns:
         (4, 4) float64 ``T_prev_from_cur`` (values rounded to float32): the current
@@ -65,8 +73,13 @@ def rgbd_odometry(prev_rgb: Tensor, prev_depth: Tensor, rgb: Tensor, depth: Tens
         OdometryUnavailable: open3d is not installed.
     """
     o3d = require_open3d()
-    h, w = depth.shape
     k = K.detach().cpu().double().numpy()
+    if scale > 1:
+        prev_rgb, prev_depth, rgb, depth = (_down(x, scale) for x in (prev_rgb, prev_depth, rgb,
+                                                                      depth))
+        k = k.copy()
+        k[:2] /= scale  # pixel (u, v) of the strided image is (scale u, scale v)
+    h, w = depth.shape
     intr = o3d.camera.PinholeCameraIntrinsic(int(w), int(h), k[0, 0], k[1, 1], k[0, 2], k[1, 2])
     opt = o3d.pipelines.odometry.OdometryOption(
         iteration_number_per_pyramid_level=o3d.utility.IntVector(list(iters)),

@@ -40,6 +40,7 @@ from spslam.health import (
     depth_fraction,
     loss_ratio,
     map_hit,
+    map_seen,
     pose_jump,
     scan_verdict,
 )
@@ -48,7 +49,7 @@ from spslam.odometry import require_open3d, rgbd_odometry
 from spslam.pixeldb import PixelDB
 from spslam.selection import covisibility, select_frames, select_keyframes
 from spslam.timing import Timers
-from spslam.tracking import constant_velocity, track_frame
+from spslam.tracking import constant_velocity, track_frame, trust_region
 
 IDENTITY7 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 
@@ -233,30 +234,52 @@ class SpSlam:
             init, iters = constant_velocity(self.poses[k - 2], self.poses[k - 1]), tc.iters
             predicted = True
         start = init
-        if tc.odometry == "always" or (tc.odometry == "first" and not predicted):
+        if tc.odometry == "always" or (tc.odometry == "first" and not predicted) \
+                or self._unseen(depth, init):
             start = self._odometry_start(rgb, depth, init)
         frgb = rgb.float() / 255.0
         res = track_frame(self.field, frgb, depth, self.K, start, self.cfg, self.gen,
                           iters=iters, timers=self.timers)
         n_iters = len(res.losses)
+        if start is not init and tc.odometry_trust_m > 0:
+            res.pose = trust_region(start, res.pose, tc.odometry_trust_m, tc.odometry_trust_deg)
         if tc.recover_ratio > 0 and start is init:
-            hc = self.cfg.health
-            ratio = loss_ratio(res.loss, [s.track_loss for s in self.stats], hc.loss_window,
-                               hc.loss_min_history)
-            if ratio > tc.recover_ratio:
-                alt = self._odometry_start(rgb, depth, init)
-                if alt is not init:
-                    again = track_frame(self.field, frgb, depth, self.K, alt, self.cfg,
-                                        self.gen, iters=slow, timers=self.timers)
-                    n_iters += len(again.losses)
-                    self.recovered.append(k)
-                    if again.loss < res.loss:
-                        res = again
+            res, n_iters = self._recover(k, rgb, depth, init, res, n_iters, slow)
         return res.pose, res.loss, n_iters, init if predicted else None
+
+    def _unseen(self, depth: Tensor, pose: Tensor) -> bool:
+        """``tracking.odometry_coverage``: whether less than that fraction of the frame, at
+        ``pose``, lies on the part of the map earlier frames observed."""
+        tc, hc, v = self.cfg.tracking, self.cfg.health, self.cfg.volume
+        if tc.odometry_coverage <= 0:
+            return False
+        with self.timers.section("health"):
+            seen = map_seen(self.field.volume, depth, self.K, pose, v.min_depth, v.max_depth,
+                            hc.hit_stride)
+        return seen < tc.odometry_coverage  # NaN (empty map or no depth): False
+
+    def _recover(self, k: int, rgb: Tensor, depth: Tensor, init: Tensor, res, n_iters: int,
+                 slow: int):
+        """``tracking.recover_ratio``: re-track frame k from the odometry start when its tracked
+        loss spiked; the result of lower loss and the iterations spent in all."""
+        tc, hc = self.cfg.tracking, self.cfg.health
+        ratio = loss_ratio(res.loss, [s.track_loss for s in self.stats], hc.loss_window,
+                           hc.loss_min_history)
+        if not ratio > tc.recover_ratio:  # NaN (too little history) too
+            return res, n_iters
+        alt = self._odometry_start(rgb, depth, init)
+        if alt is init:
+            return res, n_iters
+        again = track_frame(self.field, rgb.float() / 255.0, depth, self.K, alt, self.cfg, self.gen,
+                            iters=slow, timers=self.timers)
+        self.recovered.append(k)
+        if tc.odometry_trust_m > 0:
+            again.pose = trust_region(alt, again.pose, tc.odometry_trust_m, tc.odometry_trust_deg)
+        return (again if again.loss < res.loss else res), n_iters + len(again.losses)
 
     def _uses_odometry(self) -> bool:
         tc = self.cfg.tracking
-        return tc.odometry != "none" or tc.recover_ratio > 0
+        return tc.odometry != "none" or tc.recover_ratio > 0 or tc.odometry_coverage > 0
 
     def _keep_reference(self, k: int, rgb: Tensor, depth: Tensor) -> None:
         """Keep frame k's images as the next frame's odometry reference (when odometry is on),
@@ -275,7 +298,7 @@ class SpSlam:
             prev = pose7_to_matrix(self.poses[ref["frame"]].detach().double().cpu())
             guess = torch.linalg.inv(prev) @ pose7_to_matrix(init.detach().double().cpu())
             T = rgbd_odometry(ref["rgb"], ref["depth"], rgb, depth, self.K, guess.numpy(),
-                              v.min_depth, v.max_depth)
+                              v.min_depth, v.max_depth, scale=self.cfg.tracking.odometry_scale)
         if T is None:
             return init
         pose = matrix_to_pose7(prev @ torch.from_numpy(T))

@@ -2,16 +2,18 @@
 
 The pose is a 7-vector (tx, ty, tz, qx, qy, qz, qw) (see :mod:`spslam.geometry`), optimised with
 Adam, separate learning rates for the quaternion and the translation, on ``Mt`` random pixels
-with valid depth: one batch per frame by default, a new batch every iteration with
-``tracking.resample`` (the paper). The pose of minimum loss over the iterations is kept (the loss
-at iteration i is that of the pose before step i, so the initial pose is a candidate too; the
-last iteration takes no backward pass or step, whose pose would never be a candidate). Only the
-pose receives gradients: the map is frozen.
+with valid depth (by default only those whose point, at the start pose, lies on the part of the
+map earlier frames observed: ``tracking.observed_only``): one batch per frame by default, a new
+batch every iteration with ``tracking.resample`` (the paper). The pose of minimum loss over
+the iterations is kept (the loss at iteration i is that of the pose before step i, so the
+initial pose is a candidate too; the last iteration takes no backward pass or step, whose pose
+would never be a candidate). Only the pose receives gradients: the map is frozen.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass
 
 import torch
@@ -43,6 +45,23 @@ def constant_velocity(prev2: Tensor, prev1: Tensor) -> Tensor:
     return matrix_to_pose7(b @ torch.linalg.inv(a) @ b)
 
 
+def trust_region(start: Tensor, pose: Tensor, metres: float, degrees: float) -> Tensor:
+    """``pose`` (7,) moved back towards ``start`` along the straight path between them (lerp of
+    the translation, normalised lerp of the quaternion) until it is at most ``metres`` and
+    ``degrees`` away; ``pose`` itself where it already is."""
+    a, b = pose7_to_matrix(start.detach().double()), pose7_to_matrix(pose.detach().double())
+    dist = float((a[:3, 3] - b[:3, 3]).norm())
+    cos = float((((a[:3, :3].T @ b[:3, :3]).trace() - 1.0) / 2.0).clamp(-1.0, 1.0))
+    angle = math.degrees(math.acos(cos))
+    f = min(1.0, metres / max(dist, 1e-12), degrees / max(angle, 1e-12))
+    if f >= 1.0:
+        return pose
+    q0, q1 = start[3:], pose[3:]
+    q1 = -q1 if float((q0 * q1).sum()) < 0 else q1
+    q = q0 + f * (q1 - q0)
+    return torch.cat([start[:3] + f * (pose[:3] - start[:3]), q / q.norm()])
+
+
 class PixelSampler:
     """Draws random pixels among those with valid depth of one frame (precomputed once)."""
 
@@ -61,6 +80,22 @@ class PixelSampler:
         pick = torch.randint(0, len(self), (n,), generator=gen).to(self.flat.device)
         f = self.flat[pick]
         return torch.stack([f % self.width, f // self.width], dim=-1)
+
+
+def observed_sample(volume, sampler: PixelSampler, n: int, gen: torch.Generator,
+                    depth: Tensor, K: Tensor, pose: Tensor) -> Tensor:
+    """(m, 2) pixels, m <= n, among ``4 n`` drawn by ``sampler``: those whose depth point, with
+    ``pose`` (7,), lies in a voxel earlier frames observed (:meth:`SparseVolume.encoded`),
+    the first n of them in draw order; the first n drawn where fewer than n / 8 are."""
+    cand = sampler.sample(4 * n, gen)
+    with torch.no_grad():
+        origins, dirs = pixel_rays(cand.to(pose.dtype), K, pose.detach())
+        d = depth[cand[:, 1], cand[:, 0]].to(dirs.dtype)
+        keep = volume.encoded(origins + d[:, None] * dirs)
+    idx = torch.nonzero(keep).squeeze(1)
+    if idx.numel() < max(n // 8, 1):
+        return cand[:n]
+    return cand.index_select(0, idx[:n])
 
 
 def frame_loss(field, uv: Tensor, pose: Tensor, K: Tensor, rgb: Tensor, depth: Tensor,
@@ -115,11 +150,17 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
                             {"params": [trans], "lr": tc.lr_trans}])
     # the best loss and pose stay on the device (no host sync per iteration); read once at the end
     best_loss, best_pose, values = None, init.detach().clone(), []
-    uv = sampler.sample(tc.pixels, gen)
+
+    def draw() -> Tensor:
+        if not tc.observed_only:
+            return sampler.sample(tc.pixels, gen)
+        return observed_sample(field.volume, sampler, tc.pixels, gen, depth, K, init)
+
+    uv = draw()
     with frozen(field):
         for it in range(iters):
             if tc.resample and it > 0:
-                uv = sampler.sample(tc.pixels, gen)
+                uv = draw()
             z = ray_samples(depth[uv[:, 1], uv[:, 0]], cfg, gen)
 
             def loss_fn(lo: int, hi: int, uv: Tensor = uv, z: Tensor = z) -> Tensor:

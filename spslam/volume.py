@@ -16,7 +16,9 @@ Conventions:
   (:meth:`SparseVolume.fuse`) plus a dilation of them by a few voxels (:func:`dilate_keys`,
   :meth:`SparseVolume.allocate`), so that ray samples within the truncation band find all 8
   corners of their voxel. Dilation-only corners start with a zero embedding and zero weight; the
-  first encoded code to reach such a corner replaces its value (fusion with weight 0).
+  first encoded code to reach such a corner replaces its value (fusion with weight 0). With
+  ``volume.band_init='projective'`` the field gives them a code from the first frame that sees
+  them (:meth:`spslam.field.SceneField.integrate`) and marks them ``settled``.
 - **Query.** Trilinear interpolation of the 8 corner embeddings; a point whose voxel misses any
   corner is invalid (free space) and gets zeros. Differentiable w.r.t. the embeddings and the
   point coordinates: a block index of the complete voxels (:mod:`spslam.voxel_index`, extended
@@ -94,7 +96,10 @@ class SparseVolume(nn.Module):
     """Sparse corner embeddings with weights; see the module docstring for the conventions.
 
     State (all in ``state_dict()``, plain tensors): ``keys`` (K,) int64 in row order,
-    ``embeddings`` (K, D) parameter, ``weights`` (K,) fusion weights.
+    ``embeddings`` (K, D) parameter, ``weights`` (K,) fusion weights, ``settled`` (K,) bool
+    (the corner's code came from data: encoded, or set from a frame's projective TSDF, see
+    :meth:`spslam.field.SceneField.integrate`) and ``marks``, the row counts before the last
+    integrations (the rows a projective band init still checks).
     """
 
     # buffers (register_buffer)
@@ -102,6 +107,8 @@ class SparseVolume(nn.Module):
     weights: Tensor
     prior: Tensor
     banded: Tensor
+    settled: Tensor
+    marks: Tensor
     _sorted_keys: Tensor
     _sorted_rows: Tensor
 
@@ -118,6 +125,8 @@ class SparseVolume(nn.Module):
         # need dilating only when they are not (see SceneField.integrate); derived, not saved
         self.register_buffer("banded", torch.zeros(0, dtype=torch.bool, device=device),
                              persistent=False)
+        self.register_buffer("settled", torch.zeros(0, dtype=torch.bool, device=device))
+        self.register_buffer("marks", torch.zeros(0, dtype=torch.int64, device=device))
         self.register_buffer("_sorted_keys", self.keys.clone(), persistent=False)
         self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
         self._vox: VoxelIndex | None = None  # the complete voxels, see _voxel_index
@@ -157,6 +166,7 @@ class SparseVolume(nn.Module):
         self.keys = torch.cat([self.keys, keys.long()])
         self.weights = torch.cat([self.weights, weights.to(self.weights)])
         self.banded = torch.cat([self.banded, self.banded.new_zeros(keys.numel())])
+        self.settled = torch.cat([self.settled, weights.to(self.weights) > 0])
         self._pending.append(keys.long())
         self._reindex()
 
@@ -202,6 +212,7 @@ class SparseVolume(nn.Module):
             self.embeddings.data[r] = average(vg) if mode == "average" else vg + (pn - pg)
             self.prior[r] = pn
             self.weights[r] = total
+            self.settled[r] |= total > 0
         new = ~found
         n_new = int(new.sum())
         if n_new:
@@ -287,6 +298,24 @@ class SparseVolume(nn.Module):
         w = trilinear_weights(frac.index_select(0, idx))
         return weighted_gather(self.embeddings, rows, w), idx, valid
 
+    @torch.no_grad()
+    def encoded(self, points: Tensor) -> Tensor:
+        """(N,) bool: the point's voxel has all 8 corners allocated and settled (encoded, or
+        given a code from a frame's projective TSDF): some frame observed the region, it is not
+        only the dilation band around a surface."""
+        base, _, finite = point_voxels(points, self.voxel_size)
+        vox = self._voxel_index()
+        if len(vox) == 0 or points.shape[0] == 0:
+            return torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        pos = vox.find(base)
+        rows = vox.rows.index_select(0, pos.clamp_min(0))  # (N, 8)
+        return (pos >= 0) & finite & self.settled[rows].all(dim=1)
+
+    def push_mark(self, window: int) -> None:
+        """Record the row count before an integration, keeping the last ``window``."""
+        now = torch.tensor([self.num_corners], dtype=torch.int64, device=self.keys.device)
+        self.marks = torch.cat([self.marks, now])[-window:]
+
     def _voxel_index(self) -> VoxelIndex:
         """The complete voxels (:class:`spslam.voxel_index.VoxelIndex`).
 
@@ -350,6 +379,7 @@ class SparseVolume(nn.Module):
             self.weights,
             self.embeddings,
             self.prior,
+            self.settled,
             self._sorted_keys,
             self._sorted_rows,
         )
@@ -389,8 +419,15 @@ class SparseVolume(nn.Module):
             return
         self.prior = (emb if prior is None else prior).to(self.embeddings).detach().clone()
         self.banded = self.weights > 0  # encoded corners had their band allocated then
+        settled = state_dict.get(prefix + "settled")  # absent in models saved before it existed
+        self.settled = (self.banded.clone() if settled is None or settled.shape != keys.shape
+                        else settled.to(self.keys.device, torch.bool).clone())
+        marks = state_dict.get(prefix + "marks")
+        self.marks = (torch.zeros(0, dtype=torch.int64, device=self.keys.device) if marks is None
+                      else marks.to(self.keys.device, torch.int64).clone())
         self._reindex()
         self._vox, self._pending = None, []
         for key in state_dict:
-            if key.startswith(prefix) and key[len(prefix) :] not in names + ("prior",):
+            if key.startswith(prefix) and key[len(prefix) :] not in names + ("prior", "settled",
+                                                                             "marks"):
                 unexpected_keys.append(key)

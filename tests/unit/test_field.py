@@ -216,7 +216,7 @@ def test_integrate_equals_encoding_every_point(encoder, fusion):
     """integrate() encodes (with fusion off) only the points of voxels with a missing corner and
     dilates only corners whose band is not allocated yet: the volume and planes equal the naive
     result's."""
-    cfg = dataclasses.replace(Config(seed=0), volume=VolumeConfig(fusion=fusion),
+    cfg = dataclasses.replace(Config(seed=0), volume=VolumeConfig(fusion=fusion, band_init="zero"),
                               encoder=EncoderConfig(pixel_stride=1))
     fast, ref = SceneField(cfg), SceneField(cfg)
     moved = pose()

@@ -52,6 +52,20 @@ def test_odometry_recovers_the_relative_motion(scene):
     assert metres_inv > moved
 
 
+def test_odometry_on_strided_pixels_recovers_the_motion(scene):
+    """scale=2 reads every second pixel with the intrinsics halved: the same motion, to the
+    same tolerance as full resolution, from other pixels (not the full-resolution result)."""
+    rgb, depth, poses, K = scene
+    truth = np.linalg.inv(poses[0]) @ poses[2]
+    full = rgbd_odometry(rgb[0], depth[0], rgb[2], depth[2], K)
+    half = rgbd_odometry(rgb[0], depth[0], rgb[2], depth[2], K, scale=2)
+    assert full is not None and half is not None
+    moved = float(np.linalg.norm(truth[:3, 3]))
+    metres, deg = _error(half, truth)
+    assert metres < 0.2 * moved and deg < 0.3, (metres, deg, moved)
+    assert not np.array_equal(half, full)
+
+
 def test_odometry_repeats_bit_for_bit(scene):
     rgb, depth, _, K = scene
     runs = [rgbd_odometry(rgb[0], depth[0], rgb[1], depth[1], K) for _ in range(4)]

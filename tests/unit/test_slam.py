@@ -1,5 +1,6 @@
 """The SLAM loop on a tiny generated sequence: strategies, ablations and state round trips."""
 
+import math
 import warnings
 
 import numpy as np
@@ -81,22 +82,29 @@ def _fused_after_first_map(seq, K, fusion: bool):
     slam = _run(seq, K, ["tracking.enabled=false", f"volume.fusion={str(fusion).lower()}"], n=1)
     vol = slam.field.volume
     keys, emb = vol.keys.clone(), vol.embeddings.detach().clone()
+    settled = vol.settled.clone()
     for rgb, depth, gt in seq[1:5]:
         slam.step(rgb, depth, gt)
     assert all(s.map_iters == 0 for s in slam.stats[1:5])
-    return slam, keys, emb
+    return slam, keys, emb, settled
 
 
 def test_fusion_off_only_inserts(frames):
-    """Fusion off: a frame allocates and encodes its new corners only; every corner already there
-    keeps the embedding mapping left it. Fusion on moves them (the prior's average)."""
+    """Fusion off: a frame allocates and encodes its new corners only; every corner already
+    settled keeps the embedding mapping left it (band corners frame 0 did not see take a code from
+    the frame that first sees them: volume.band_init). Fusion on moves them (the prior's
+    average)."""
     seq, K = frames
-    off, keys, emb = _fused_after_first_map(seq, K, fusion=False)
+    off, keys, emb, settled = _fused_after_first_map(seq, K, fusion=False)
     vol, n = off.field.volume, len(keys)
     assert vol.num_corners > n                      # frames 1-4 did insert corners
     assert torch.equal(vol.keys[:n], keys)          # the old ones kept their rows
-    assert torch.equal(vol.embeddings.detach()[:n], emb)
-    on, keys_on, emb_on = _fused_after_first_map(seq, K, fusion=True)
+    assert torch.equal(vol.embeddings.detach()[:n][settled], emb[settled])
+    late = vol.settled[:n] & ~settled               # settled by frames 1-4 (a later view)
+    assert late.any() and not torch.equal(vol.embeddings.detach()[:n][late], emb[late])
+    same = ~vol.settled[:n]                         # still unseen: untouched
+    assert torch.equal(vol.embeddings.detach()[:n][same], emb[same])
+    on, keys_on, emb_on, _ = _fused_after_first_map(seq, K, fusion=True)
     # ground-truth poses: the same corners are allocated, only their fusion differs
     assert on.field.volume.num_corners == vol.num_corners and torch.equal(keys_on, keys)
     assert not torch.equal(on.field.volume.embeddings.detach()[:n], emb_on)
@@ -218,3 +226,39 @@ def test_ground_truth_entry_of_the_mapping_floor_benchmark(frames):
         err = np.abs(loop.poses_matrix().numpy() - np.stack(rel)).max()
         assert (err > 1e-4) == moved, err
         assert err < 0.05
+
+
+def test_odometry_coverage_starts_unseen_frames_from_odometry(frames):
+    """tracking.odometry_coverage: a frame whose view lies less than that fraction on the
+    observed map starts from odometry. At 1.0 (never that much seen) every frame does; at 0
+    only frame 1 (tracking.odometry=first); with a trust region the tracked poses stay within it
+    of odometry's."""
+    seq, K = frames
+    base = ["tracking.odometry=first", "tracking.recover_ratio=0"]
+    off = _run(seq, K, base)
+    assert off.timers.calls["odometry"] == 1
+    on = _run(seq, K, base + ["tracking.odometry_coverage=1.0"])
+    assert on.timers.calls["odometry"] == len(seq) - 1
+    trust = _run(seq, K, base + ["tracking.odometry_coverage=1.0",
+                                 "tracking.odometry_trust_m=0.0005",
+                                 "tracking.odometry_trust_deg=0.01"])
+    assert not torch.equal(trust.poses, on.poses)
+
+
+def test_map_seen_counts_observed_voxels_only(frames):
+    from spslam.health import map_hit, map_seen
+
+    seq, K = frames
+    slam = _run(seq, K, ["tracking.enabled=false"], n=1)
+    rgb, depth, gt = seq[0]
+    pose = slam.poses[0]
+    v = slam.cfg.volume
+    hit = map_hit(slam.field.volume, depth, K, pose, v.min_depth, v.max_depth, 1)
+    seen = map_seen(slam.field.volume, depth, K, pose, v.min_depth, v.max_depth, 1)
+    assert 0.7 < seen <= hit <= 1.0  # the encoder skips some pixels (stride, no normal)
+    moved = pose.clone()
+    moved[:3] += torch.tensor([0.0, 0.0, -0.5])  # the surface 0.5 m further: outside the map
+    far = map_seen(slam.field.volume, depth, K, moved, v.min_depth, v.max_depth, 1)
+    assert far < 0.2
+    empty = _run(seq, K, ["tracking.enabled=false"], n=0)
+    assert math.isnan(map_seen(empty.field.volume, depth, K, pose, v.min_depth, v.max_depth, 1))

@@ -172,7 +172,8 @@ def test_inspection_helpers():
     lo, hi = vol.bounds()
     assert torch.allclose(lo, torch.tensor([1.0, 2.0, 3.0]) * VS)
     assert torch.allclose(hi, torch.tensor([2.0, 3.0, 4.0]) * VS)
-    assert vol.nbytes == 8 * (8 + 8 * 4 + 4 + 8 * 4 + 8 + 8)  # keys, emb, w, prior, index
+    # keys, emb, w, prior, settled, index
+    assert vol.nbytes == 8 * (8 + 8 * 4 + 4 + 8 * 4 + 1 + 8 + 8)
     empty = SparseVolume(VS, 8)
     assert empty.bounds() is None and empty.num_voxels == 0
     assert empty.voxel_centres().shape == (0, 3)
@@ -185,10 +186,11 @@ def test_state_dict_round_trip_safe_load():
     torch.save(vol.state_dict(), buf)
     buf.seek(0)
     state = torch.load(buf, weights_only=True)
-    assert set(state) == {"keys", "embeddings", "weights", "prior"}
+    assert set(state) == {"keys", "embeddings", "weights", "prior", "settled", "marks"}
     fresh = SparseVolume(VS, 8)
     fresh.load_state_dict(state)
     assert torch.equal(fresh.keys, vol.keys) and torch.equal(fresh.weights, vol.weights)
+    assert torch.equal(fresh.settled, vol.weights > 0)
     assert torch.equal(fresh.embeddings, vol.embeddings) and fresh.embeddings.requires_grad
     pts = torch.rand(50, 3) * 0.12 - 0.04
     assert torch.equal(fresh.query(pts)[0], vol.query(pts)[0])
