@@ -68,11 +68,11 @@ class VolumeConfig(Checked):
     sample within tr of the observed depth D lies within tr * |d| of the observed point (|d| the
     ray direction's length with camera z = 1, up to about 1.5 at wide-angle image corners), so
     ceil(1.5 * tr / voxel_size) = 3 makes every such sample find all 8 corners of its voxel."""
-    band_init: Literal["zero", "projective"] = "projective"
-    """The code of a band corner (allocated by the dilation, never encoded). 'zero': a zero
-    embedding, which the pretrained decoder reads as a surface nearby (TSDF about -0.2), so
+    band_init: Literal["zero", "projective"] = "zero"
+    """The code of a band corner (allocated by the dilation, never encoded). 'zero' (default): a
+    zero embedding, which the pretrained decoder reads as a surface nearby (TSDF about -0.2), so
     until mapping has fitted it the band is full of surfaces that are not there. 'projective'
-    (default, not in the paper): the first frame that sees the corner in front of its surface
+    (not in the paper): the first frame that sees the corner in front of its surface
     (or within tr behind it) gives it the code, among the frame's freshly encoded ones, whose
     decoded TSDF is nearest the corner's projective TSDF ``(D - z) / tr``; a corner no frame has
     seen that way yet is checked again for ``band_init_window`` frames. Measured: README,
@@ -205,12 +205,12 @@ class TrackingConfig(Checked):
     map cannot pull a frame further than this from what the images say. 0 (default): off."""
     odometry_trust_deg: NonNeg = 0.15
     """The angle of ``odometry_trust_m``'s region."""
-    observed_only: bool = True
+    observed_only: bool = False
     """Track with the pixels whose depth point, at the start pose, lies in a voxel whose 8
     corners earlier frames settled (encoded, or a projective band init: ``volume.band_init``;
     fall back to all pixels where fewer than an eighth are): rays into parts the map has not
-    seen yet carry no information on the pose, only a pull towards the parts it has. False (the
-    paper): every pixel with valid depth."""
+    seen yet carry no information on the pose, only a pull towards the parts it has. False
+    (default, the paper): every pixel with valid depth. Measured: README, "Defaults, measured"."""
     recover_ratio: NonNeg = 3.0
     """Re-track a frame whose tracked loss exceeds this multiple of the running median
     (``health.loss_window`` frames, the ``loss_spike`` flag's rule) from the odometry start, with

@@ -10,7 +10,7 @@ volume:
   embed_dim: 8
   fusion: false             # the paper fuses (true); off tracked better here (README)
   fusion_mode: residual     # with fusion on: the average updates the encoded prior
-  band_init: projective     # band corners start from the code of their projective TSDF (not in the paper)
+  band_init: zero           # projective: band corners start from their projective TSDF's code
   band_init_window: 30      # frames a band corner not seen yet stays a candidate
 encoder:
   hidden: 64
@@ -41,7 +41,7 @@ tracking:
   resample: false          # one pixel batch per frame (the paper redraws each iteration)
   odometry: first          # frame 1 starts from RGB-D odometry (the paper: none)
   recover_ratio: 3.0       # re-track loss spikes from odometry (the paper: 0, off)
-  observed_only: true      # track with pixels on the part of the map seen before (the paper: all)
+  observed_only: false     # true: track with pixels on the part of the map seen before
   odometry_scale: 1        # odometry on every n-th pixel per axis
   odometry_coverage: 0.0   # start from odometry where less of the frame is on the seen map (0: off)
   odometry_trust_m: 0.0    # keep tracked poses this close to an odometry start (0: off)

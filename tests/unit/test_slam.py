@@ -79,7 +79,8 @@ def test_keyframe_strategy(frames):
 def _fused_after_first_map(seq, K, fusion: bool):
     """(slam, corner keys, embeddings) after frame 0 (mapped), then frames 1-4 integrated with
     ground-truth poses and no mapping step among them."""
-    slam = _run(seq, K, ["tracking.enabled=false", f"volume.fusion={str(fusion).lower()}"], n=1)
+    slam = _run(seq, K, ["tracking.enabled=false", f"volume.fusion={str(fusion).lower()}",
+                         "volume.band_init=projective"], n=1)
     vol = slam.field.volume
     keys, emb = vol.keys.clone(), vol.embeddings.detach().clone()
     settled = vol.settled.clone()
@@ -249,7 +250,7 @@ def test_map_seen_counts_observed_voxels_only(frames):
     from spslam.health import map_hit, map_seen
 
     seq, K = frames
-    slam = _run(seq, K, ["tracking.enabled=false"], n=1)
+    slam = _run(seq, K, ["tracking.enabled=false", "volume.band_init=projective"], n=1)
     rgb, depth, gt = seq[0]
     pose = slam.poses[0]
     v = slam.cfg.volume
