@@ -86,6 +86,19 @@ def pose_jump(start: Tensor, pose: Tensor) -> tuple[float, float]:
     return metres, math.degrees(math.acos(float(cos.clamp(-1.0, 1.0))))
 
 
+def _frame_points(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
+                  max_depth: float, stride: int) -> Tensor | None:
+    """The depth's valid pixels (every ``stride``-th per axis) back-projected with ``pose``, on
+    the volume's device; None when the volume is empty or no pixel is valid."""
+    if volume.num_voxels == 0:
+        return None
+    Ks = K.detach().clone().float()
+    Ks[:2] /= stride  # pixel centres at integers: u = stride * u_s
+    pts, _ = backproject(depth[::stride, ::stride].float(), Ks, pose.detach().float(),
+                         min_depth, max_depth)
+    return pts.to(volume.embeddings.device) if pts.shape[0] else None
+
+
 def map_hit(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
             max_depth: float, stride: int) -> float:
     """Fraction of the depth's valid pixels (every ``stride``-th per axis), back-projected with
@@ -95,16 +108,11 @@ def map_hit(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
     Args:
         volume: :class:`spslam.volume.SparseVolume`; depth: (H, W) metres; K: (3, 3).
     """
-    if volume.num_voxels == 0:
-        return math.nan
-    Ks = K.detach().clone().float()
-    Ks[:2] /= stride  # pixel centres at integers: u = stride * u_s
-    pts, _ = backproject(depth[::stride, ::stride].float(), Ks, pose.detach().float(),
-                         min_depth, max_depth)
-    if pts.shape[0] == 0:
+    pts = _frame_points(volume, depth, K, pose, min_depth, max_depth, stride)
+    if pts is None:
         return math.nan
     with torch.no_grad():
-        _, _, valid = volume.query_valid(pts.to(volume.embeddings.device))
+        _, _, valid = volume.query_valid(pts)
     return float(valid.float().mean())
 
 
@@ -113,15 +121,8 @@ def map_seen(volume, depth: Tensor, K: Tensor, pose: Tensor, min_depth: float,
     """Like :func:`map_hit`, the fraction of the points in voxels earlier frames observed
     (:meth:`spslam.volume.SparseVolume.encoded`: all 8 corners settled), not only allocated; NaN
     when the volume is empty or no pixel is valid."""
-    if volume.num_voxels == 0:
-        return math.nan
-    Ks = K.detach().clone().float()
-    Ks[:2] /= stride
-    pts, _ = backproject(depth[::stride, ::stride].float(), Ks, pose.detach().float(),
-                         min_depth, max_depth)
-    if pts.shape[0] == 0:
-        return math.nan
-    return float(volume.encoded(pts.to(volume.embeddings.device)).float().mean())
+    pts = _frame_points(volume, depth, K, pose, min_depth, max_depth, stride)
+    return math.nan if pts is None else float(volume.encoded(pts).float().mean())
 
 
 @dataclass
