@@ -150,6 +150,15 @@ class RenderConfig(Checked):
     color_min_weight: NonNeg = 1e-4
     """Samples with a compositing weight at or below this skip the colour decoder (their
     contribution to the rendered colour is negligible); 0 decodes every sample."""
+    fused: bool = True
+    """Tracking renders and scores its rays with the fused C kernel
+    (:func:`spslam.native.render_loss`: the same loss and pose gradient to float rounding, about
+    1.5 times faster per iteration) where it applies (the CPU with the C kernels, decoders of
+    :func:`spslam.field.mlp` with no point input); False: the torch code."""
+    fused_mapping: bool = False
+    """Mapping and refinement too (:func:`spslam.native.render_grads`: the field's and poses'
+    gradients, equal to the torch code's to float rounding). Off by default: measured no faster
+    than the torch code there (README, "Speed on the CPU")."""
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from . import native
 from .config import Config, LearningRates
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .gather import sync_free
@@ -62,6 +63,17 @@ def geometry_decoder(embed_dim: int, hidden: int, layers: int, point_input: str)
         raise ValueError(f"decoder.point_input must be one of {sorted(POINT_FEATURES)}, got "
                          f"{point_input!r}")
     return mlp(embed_dim + POINT_FEATURES[point_input], hidden, layers, 1)
+
+
+def _linears(seq: nn.Module) -> list[nn.Linear] | None:
+    """The Linear layers of a :func:`mlp` stack (Linear, ReLU, ..., Linear), else None."""
+    mods = list(seq.children()) if isinstance(seq, nn.Sequential) else []
+    if not mods or len(mods) % 2 != 1:
+        return None
+    linears = [m for m in mods[::2] if isinstance(m, nn.Linear) and m.bias is not None]
+    if len(linears) != len(mods[::2]) or not all(isinstance(m, nn.ReLU) for m in mods[1::2]):
+        return None
+    return linears
 
 
 def mlp(n_in: int, hidden: int, layers: int, n_out: int) -> nn.Sequential:
@@ -263,6 +275,34 @@ class SceneField(nn.Module):
         vol.embeddings.data[rows] = emb
         vol.prior[rows] = emb
         vol.settled[rows] = True
+
+    def render_tables(self) -> native.RenderTables | None:
+        """The field, frozen, in the layout of the fused renderer
+        (:func:`spslam.native.render_loss`), or None where it does not apply: the C kernels not
+        usable (:func:`spslam.native.usable`), a sync-free device, a point input to the geometry
+        decoder, decoders other than :func:`mlp` stacks of one depth and width (at most 8
+        layers), or an empty volume or tri-plane. Valid until the field next changes."""
+        emb, feat = self.volume.embeddings, self.triplane.features
+        if not native.usable(emb, feat) or sync_free(emb) or self.point_input != "none":
+            return None
+        geo, col = _linears(self.geo_decoder), _linears(self.color_decoder)
+        if geo is None or col is None or len(geo) != len(col) or len(geo) > 9:
+            return None
+        hidden = geo[0].out_features if len(geo) > 1 else 0
+        if any(lin.out_features != hidden for lin in geo[:-1] + col[:-1]):
+            return None
+        vox = self.volume._voxel_index()
+        if len(vox) == 0 or feat.shape[0] == 0:
+            return None
+        blocks, block_rows, slots = vox.search_tables()
+        return native.RenderTables(
+            emb.detach().contiguous(), vox.rows.contiguous(), blocks.contiguous(),
+            block_rows.contiguous(), slots.contiguous(), float(self.volume.voxel_size),
+            native.pack_mlp(geo, emb.dtype), native.pack_mlp(col, emb.dtype),
+            native.pack_mlp(geo, emb.dtype, True), native.pack_mlp(col, emb.dtype, True),
+            len(geo) - 1, hidden, feat.detach().contiguous(),
+            self.triplane.origin.cpu().long().contiguous(),
+            self.triplane.size.cpu().long().contiguous(), float(self.triplane.cell))
 
     def param_groups(self, lr: LearningRates | None = None) -> list[dict]:
         """Optimiser parameter groups: embeddings, planes, decoders, with the learning rates

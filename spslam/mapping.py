@@ -11,11 +11,13 @@ no optimiser state lives between steps.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from spslam import native
 from spslam.config import Config, LearningRates
 from spslam.geometry import pixel_rays
 from spslam.losses import total_loss
@@ -102,11 +104,48 @@ class JointOptimisation:
 
         self.optimizer.zero_grad(set_to_none=True)
         params = [p for g in self.optimizer.param_groups for p in g["params"] if p.requires_grad]
-        loss = grouped_backward(fidx.numel(), self.cfg.slam.ray_groups, loss_fn, params, timers,
-                                "map")
+        tables = self.field.render_tables() if self.cfg.render.fused_mapping else None
+        if tables is not None:
+            loss = self._fused_backward(tables, fidx, uv, rgb, depth, z, params, timers)
+        else:
+            loss = grouped_backward(fidx.numel(), self.cfg.slam.ray_groups, loss_fn, params,
+                                    timers, "map")
         with timers.section("map_optimiser"):
             self.optimizer.step()
         return loss
+
+    def _fused_backward(self, tables: native.RenderTables, fidx: Tensor, uv: Tensor,
+                        rgb: Tensor, depth: Tensor, z: Tensor, params: list[Tensor],
+                        timers: Timers) -> Tensor:
+        """The loss of the rays and its gradient written to every parameter's ``.grad`` (zeros
+        where it does not reach), with the fused renderer (:func:`spslam.native.render_grads`);
+        the kernel's forward and backward parts go to ``map_forward`` and ``map_backward``."""
+        field, lw = self.field, self.cfg.loss
+        with torch.set_grad_enabled(self.pose_param is not None):
+            ray_poses = self._ray_poses(fidx)
+            origins, dirs = pixel_rays(uv.to(ray_poses.dtype), self.K, ray_poses)
+        res = native.render_grads(tables, origins.detach(), dirs.detach(), z, depth, rgb,
+                                  self.cfg.volume.truncation, self.cfg.render.color_min_weight,
+                                  (lw.rgb, lw.depth, lw.sdf, lw.free_space))
+        timers.add("map_forward", res.seconds[0])
+        t0 = time.perf_counter()
+        grads: dict[int, Tensor] = {id(field.volume.embeddings): res.embeddings,
+                                    id(field.triplane.features): res.features}
+        for seq, packed in ((field.geo_decoder, res.geo), (field.color_decoder, res.color)):
+            layers = [m for m in seq.children() if isinstance(m, torch.nn.Linear)]
+            for p, g in zip((q for lin in layers for q in (lin.weight, lin.bias)),
+                            native.unpack_mlp(packed, layers), strict=True):
+                grads[id(p)] = g
+        if self.pose_param is not None:
+            (g_pose,) = torch.autograd.grad(
+                [origins, dirs], [self.pose_param],
+                [res.g_origins.to(origins.dtype), res.g_dirs.to(dirs.dtype)])
+            grads[id(self.pose_param)] = g_pose
+        for p in params:
+            got = grads.get(id(p))
+            p.grad = torch.zeros_like(p) if got is None else got.to(p.dtype)
+        timers.add("map_backward", res.seconds[1] + time.perf_counter() - t0)
+        return res.loss.detach().to(origins.dtype)
 
     def write_poses(self, poses: Tensor) -> None:
         """Copy the optimised poses, quaternions normalised (qw >= 0), into rows ``frame_ids`` of

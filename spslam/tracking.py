@@ -2,23 +2,27 @@
 
 The pose is a 7-vector (tx, ty, tz, qx, qy, qz, qw) (see :mod:`spslam.geometry`), optimised with
 Adam, separate learning rates for the quaternion and the translation, on ``Mt`` random pixels
-with valid depth (by default only those whose point, at the start pose, lies on the part of the
-map earlier frames observed: ``tracking.observed_only``): one batch per frame by default, a new
+with valid depth (with ``tracking.observed_only``, only those whose point, at the start pose,
+lies on the part of the map earlier frames observed): one batch per frame by default, a new
 batch every iteration with ``tracking.resample`` (the paper). The pose of minimum loss over
 the iterations is kept (the loss at iteration i is that of the pose before step i, so the
 initial pose is a candidate too; the last iteration takes no backward pass or step, whose pose
-would never be a candidate). Only the pose receives gradients: the map is frozen.
+would never be a candidate). Only the pose receives gradients: the map is frozen, so on the
+CPU the rays are rendered and scored by one fused C kernel (``render.fused``,
+:func:`spslam.native.render_loss`) that also gives their gradient.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import time
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from spslam import native
 from spslam.config import Config
 from spslam.geometry import matrix_to_pose7, pixel_rays, pose7_to_matrix
 from spslam.losses import total_loss
@@ -113,6 +117,30 @@ def frame_loss(field, uv: Tensor, pose: Tensor, K: Tensor, rgb: Tensor, depth: T
     return loss
 
 
+def _fused_step(tables: native.RenderTables, uv: Tensor, trans: Tensor, quat: Tensor, K: Tensor,
+                rgb: Tensor, depth: Tensor, z: Tensor, cfg: Config, timers: Timers,
+                backward: bool) -> Tensor:
+    """:func:`frame_loss` of pixels ``uv`` with the fused renderer, its gradient written to
+    ``trans.grad`` and ``quat.grad`` (unless ``backward`` is False); returns the loss, detached.
+    The kernel's forward and backward parts go to ``track_forward`` and ``track_backward``
+    (the latter with the autograd pass from the rays to the pose)."""
+    u, v = uv[:, 0], uv[:, 1]
+    lw = cfg.loss
+    split: list[float] = []
+    with torch.set_grad_enabled(backward):
+        pose = torch.cat([trans, quat])
+        origins, dirs = pixel_rays(uv.to(pose.dtype), K, pose)
+        loss = native.render_loss(tables, origins, dirs, z, depth[v, u], rgb[v, u],
+                                  cfg.volume.truncation, cfg.render.color_min_weight,
+                                  (lw.rgb, lw.depth, lw.sdf, lw.free_space), split)
+    timers.add("track_forward", split[0])
+    if backward:
+        t0 = time.perf_counter()
+        trans.grad, quat.grad = torch.autograd.grad(loss, [trans, quat])
+        timers.add("track_backward", split[1] + time.perf_counter() - t0)
+    return loss.detach()
+
+
 @contextlib.contextmanager
 def frozen(module: torch.nn.Module):
     """Turn off ``requires_grad`` of the module's parameters inside the block (restored after),
@@ -158,6 +186,7 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
 
     uv = draw()
     with frozen(field):
+        tables = field.render_tables() if cfg.render.fused else None
         for it in range(iters):
             if tc.resample and it > 0:
                 uv = draw()
@@ -170,8 +199,12 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
             pose = torch.cat([trans, quat]).detach()
             last = it == iters - 1  # the pose a last step would give is never a candidate
             opt.zero_grad(set_to_none=True)
-            value = grouped_backward(uv.shape[0], cfg.slam.ray_groups, loss_fn, [trans, quat],
-                                     timers, "track", backward=not last)
+            if tables is not None:
+                value = _fused_step(tables, uv, trans, quat, K, rgb, depth, z, cfg, timers,
+                                    backward=not last)
+            else:
+                value = grouped_backward(uv.shape[0], cfg.slam.ray_groups, loss_fn,
+                                         [trans, quat], timers, "track", backward=not last)
             values.append(value)
             if best_loss is None:
                 best_loss = torch.full_like(value, float("inf"))

@@ -99,8 +99,12 @@ class VoxelIndex:
         """Voxel positions (N,) int64 of world points (N, 3) (voxel ``floor(p / voxel_size)``),
         -1 where it is not complete or the point is not finite: :meth:`find` of
         :func:`spslam.volume.point_voxels` in one fused pass (:mod:`spslam.native`, CPU only)."""
-        return native.voxel_find(points, voxel_size, self._sorted_blocks, self._sorted_block_rows,
-                                 self._slots)
+        return native.voxel_find(points, voxel_size, *self.search_tables())
+
+    def search_tables(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The sorted block keys, their rows and the int32 slot table: what
+        :func:`spslam.native.voxel_find` (and the fused renderer) search."""
+        return self._sorted_blocks, self._sorted_block_rows, self._slots
 
     def sorted(self) -> tuple[Tensor, Tensor]:
         """(keys (V,) sorted, rows (V, 8)) of all voxels."""

@@ -28,17 +28,23 @@ import platform
 import subprocess
 import tempfile
 import threading
+import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Sequence
 
 import torch
 from torch import Tensor
 
 from ..threads import GrowingPool
 
-__all__ = ["available", "usable", "set_enabled", "use", "voxel_find", "trilerp", "triplane"]
+__all__ = ["available", "usable", "set_enabled", "use", "voxel_find", "trilerp", "triplane",
+           "render_loss", "render_grads", "FieldGrads", "RenderTables", "pack_mlp", "unpack_mlp"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
+_INCLUDES = (Path(__file__).with_name("render.inc"),)
+"""Files ``kernels.c`` includes: part of the source the build cache is keyed by."""
 _FLAGS = ["-O3", "-fPIC", "-shared", "-fno-strict-aliasing"]
 _lock = threading.Lock()
 _state: dict = {"lib": None, "tried": False, "enabled": os.environ.get("SPSLAM_NATIVE", "1") != "0"}
@@ -52,6 +58,11 @@ def _cache_dir() -> Path:
         return Path(env)
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "spslam"
+
+
+def source_bytes() -> bytes:
+    """The kernels' source: ``kernels.c`` and the files it includes."""
+    return b"".join(f.read_bytes() for f in (_SOURCE, *_INCLUDES))
 
 
 def _build(src: bytes) -> Path:
@@ -83,7 +94,7 @@ def _load():
         if not _state["tried"]:
             _state["tried"] = True
             try:
-                _state["lib"] = _declare(ctypes.CDLL(str(_build(_SOURCE.read_bytes()))))
+                _state["lib"] = _declare(ctypes.CDLL(str(_build(source_bytes()))))
             except (OSError, subprocess.SubprocessError) as e:
                 warnings.warn(f"spslam.native: the C kernels are unavailable ({e}); using the "
                               f"torch code", RuntimeWarning, stacklevel=3)
@@ -103,6 +114,12 @@ def _declare(lib):
         # d, aux0, aux1, scale, points, n, grad, k0, k1, g_table
         "trilerp_bwd_table": [N, P, P, D, P, N, P, N, N, P],
         "triplane_bwd_table": [N, P, P, D, P, N, P, N, N, P],
+        # origins, dirs, z, depth, rgb, samples, table, dim, vox_rows, blocks, block_rows,
+        # nblocks, slots, voxel_size, geo and colour weights, both transposed, layers, hidden,
+        # features, channels, origin, size, cell, params, lo, hi, loss, g_origins, g_dirs,
+        # seconds, points, vpos, kept, g_emb, g_feat, g_dec, chunk
+        "render_loss": [P, P, P, P, P, N, P, N, P, P, P, N, P, D, P, P, P, P, N, N, P, N, P, P,
+                        D, P, N, N, P, P, P, P, P, P, P, P, P, P, N],
     }
     for name, args in sig.items():
         for s in ("f", "d"):
@@ -206,17 +223,35 @@ class _Lookup(torch.autograd.Function):
         grad = grad.contiguous().to(table.dtype)
         n, d = points.shape[0], table.shape[1]
         g_table = g_pts = None
-        if ctx.needs_input_grad[1]:  # channels split: each row's sum in point order
-            g_table = torch.zeros_like(table)
-            fn = _fn(f"{kind}_bwd_table", table.dtype)
-            _split(d, lambda k0, k1: fn(d, _ptr(aux0), _ptr(aux1), scale, _ptr(points), n,
-                                        _ptr(grad), k0, k1, _ptr(g_table)), grain=1)
+        if ctx.needs_input_grad[1]:
+            g_table = _table_grad(kind, table, aux0, aux1, scale, points, grad)
         if ctx.needs_input_grad[2]:
             g_pts = torch.empty_like(points)
             fn = _fn(f"{kind}_bwd_pts", table.dtype)
             _split(n, lambda lo, hi: fn(_ptr(table), d, _ptr(aux0), _ptr(aux1), scale,
                                         _ptr(points), lo, hi, _ptr(grad), _ptr(g_pts)))
         return None, g_table, g_pts, None, None, None
+
+
+def _table_grad(kind: str, table: Tensor, aux0: Tensor, aux1: Tensor, scale: float,
+                points: Tensor, grad: Tensor, split: bool = True) -> Tensor:
+    """The gradient of a lookup's table from that of its output ``grad`` (M, D) at ``points``
+    (split by channels over the threads unless ``split`` is False: each row's sum runs in point
+    order either way)."""
+    g_table = torch.zeros_like(table)
+    n, d = points.shape[0], table.shape[1]
+    if n == 0:
+        return g_table
+    fn = _fn(f"{kind}_bwd_table", table.dtype)
+
+    def call(k0: int, k1: int) -> None:
+        fn(d, _ptr(aux0), _ptr(aux1), scale, _ptr(points), n, _ptr(grad), k0, k1, _ptr(g_table))
+
+    if split:
+        _split(d, call, grain=1)
+    else:
+        call(0, d)
+    return g_table
 
 
 def trilerp(table: Tensor, points: Tensor, vox_rows: Tensor, vpos: Tensor,
@@ -239,3 +274,243 @@ def triplane(features: Tensor, points: Tensor, origin: Tensor, size: Tensor,
                          points.to(features.dtype).contiguous(),
                          origin.detach().cpu().long().contiguous(),
                          size.detach().cpu().long().contiguous(), float(cell))
+
+
+# ----------------------------------------------------------------------------- renderer
+@dataclass(frozen=True)
+class RenderTables:
+    """The constants of :func:`render_loss`: the scene field, frozen, in the kernel's layout
+    (built by :meth:`spslam.field.SceneField.render_tables`). One dtype, CPU, contiguous."""
+
+    embeddings: Tensor
+    """(K, E) corner embeddings."""
+    vox_rows: Tensor
+    """(V, 8) int64 corner rows of the complete voxels."""
+    blocks: Tensor
+    """The voxel index's sorted block keys, their rows and the int32 slot table
+    (:class:`spslam.voxel_index.VoxelIndex`)."""
+    block_rows: Tensor
+    slots: Tensor
+    voxel_size: float
+    geo: Tensor
+    """The geometry decoder's weights packed by :func:`pack_mlp` (input E, output 1)."""
+    color: Tensor
+    """The colour decoder's, packed (input C, output 3)."""
+    geo_t: Tensor
+    """Both again with every weight matrix transposed (``pack_mlp(..., transposed=True)``)."""
+    color_t: Tensor
+    layers: int
+    """Hidden layers of each decoder (the same for both)."""
+    hidden: int
+    features: Tensor
+    """(R, C) tri-plane features; ``origin`` and ``size`` (3,) int64 its box."""
+    origin: Tensor
+    size: Tensor
+    cell: float
+
+
+def pack_mlp(linears: Sequence[torch.nn.Linear], dtype: torch.dtype,
+             transposed: bool = False) -> Tensor:
+    """The weights and biases of a Linear stack, layer by layer (W, or W transposed, row-major,
+    then b)."""
+    parts = []
+    for lin in linears:
+        w = lin.weight.detach()
+        parts += [(w.t() if transposed else w).reshape(-1), lin.bias.detach().reshape(-1)]
+    return torch.cat(parts).to(dtype).contiguous()
+
+
+_scratch_buffers = threading.local()
+
+
+def _scratch(name: str, shape: tuple, dtype: torch.dtype) -> Tensor:
+    """A buffer of this thread's, reused by the next call of the same shape and dtype (the
+    mapping outputs are a few MB per iteration: fresh ones would be zeroed by the system page
+    by page every time). Its content is whatever the last call left."""
+    pool = getattr(_scratch_buffers, "pool", None)
+    if pool is None:
+        pool = _scratch_buffers.pool = {}
+    buf = pool.get(name)
+    if buf is None or buf.shape != shape or buf.dtype != dtype:
+        buf = pool[name] = torch.empty(shape, dtype=dtype)
+    return buf
+
+
+def _render(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, depth: Tensor,
+            rgb: Tensor, params: tuple, grads: bool, field_grads: bool = False) -> dict:
+    """Call the kernel over the rays (split over threads; at blocks of ``_RAY_GRAIN`` rays with
+    ``field_grads``). Returns the per-ray losses, the rays' gradients (``grads``), the mapping
+    outputs (``field_grads``, see render.inc) and the forward / backward CPU seconds."""
+    n, s = z.shape
+    dt = tab.embeddings.dtype
+    e, c = tab.embeddings.shape[1], tab.features.shape[1]
+    o, d = origins.detach().to(dt).contiguous(), dirs.detach().to(dt).contiguous()
+    zz, dd = z.detach().to(dt).contiguous(), depth.detach().to(dt).contiguous()
+    cc = rgb.detach().to(dt).contiguous()
+    prm = torch.tensor([*params, 1.0 / max(n, 1)], dtype=torch.float64)
+    out: dict = {"loss": torch.empty(n, dtype=dt)}
+    if grads or field_grads:
+        out["g_origins"], out["g_dirs"] = torch.empty(n, 3, dtype=dt), torch.empty(n, 3, dtype=dt)
+    blocks = -(-n // _RAY_GRAIN)
+    if field_grads:
+        out.update(points=_scratch("points", (n * s, 3), dt),
+                   vpos=_scratch("vpos", (n * s,), torch.int64),
+                   kept=_scratch("kept", (n * s,), torch.int8),
+                   g_emb=_scratch("g_emb", (n * s, e), dt),
+                   g_feat=_scratch("g_feat", (n * s, c), dt),
+                   g_dec=torch.zeros(blocks, tab.geo.numel() + tab.color.numel(), dtype=dt))
+    fn = _fn("render_loss", dt)
+    seconds: list[Tensor] = []
+
+    def opt(name: str):
+        return _ptr(out[name]) if name in out else None
+
+    def call(lo: int, hi: int) -> None:
+        sec = torch.zeros(2, dtype=torch.float64)
+        fn(_ptr(o), _ptr(d), _ptr(zz), _ptr(dd), _ptr(cc), s, _ptr(tab.embeddings), e,
+           _ptr(tab.vox_rows), _ptr(tab.blocks), _ptr(tab.block_rows), tab.blocks.numel(),
+           _ptr(tab.slots), tab.voxel_size, _ptr(tab.geo), _ptr(tab.color),
+           _ptr(tab.geo_t), _ptr(tab.color_t), tab.layers, tab.hidden,
+           _ptr(tab.features), c, _ptr(tab.origin), _ptr(tab.size), tab.cell,
+           _ptr(prm), lo, hi, _ptr(out["loss"]), opt("g_origins"), opt("g_dirs"), _ptr(sec),
+           opt("points"), opt("vpos"), opt("kept"), opt("g_emb"), opt("g_feat"), opt("g_dec"),
+           _RAY_GRAIN)
+        seconds.append(sec)
+
+    if field_grads:  # whole blocks per thread
+        _split(blocks, lambda b0, b1: call(b0 * _RAY_GRAIN, min(b1 * _RAY_GRAIN, n)), grain=1)
+    else:
+        _split(n, call, grain=_RAY_GRAIN)
+    out["seconds"] = [float(v) for v in torch.stack(seconds).sum(0)]
+    return out
+
+
+def _wall_split(t0: float, seconds: list[float]) -> list[float]:
+    """The wall time since ``t0`` in the proportion of the kernel's forward / backward time."""
+    wall = time.perf_counter() - t0
+    f, b = seconds
+    return [wall * f / max(f + b, 1e-12), wall * b / max(f + b, 1e-12)]
+
+
+class _RenderLoss(torch.autograd.Function):
+    """Sum of the rays' losses; the kernel writes the gradients w.r.t. the rays in the same pass,
+    and the backward only scales them."""
+
+    @staticmethod
+    def forward(ctx, origins: Tensor, dirs: Tensor, z: Tensor, depth: Tensor, rgb: Tensor,
+                tab: RenderTables, params: tuple, split: list) -> Tensor:
+        grads = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        t0 = time.perf_counter()
+        out = _render(tab, origins, dirs, z, depth, rgb, params, grads)
+        split += _wall_split(t0, out["seconds"])
+        ctx.save_for_backward(out.get("g_origins"), out.get("g_dirs"))
+        ctx.dtypes = (origins.dtype, dirs.dtype)
+        return out["loss"].sum().to(origins.dtype)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        g_o, g_d = ctx.saved_tensors
+        go = gd = None
+        if ctx.needs_input_grad[0]:
+            go = (g_o * grad.to(g_o.dtype)).to(ctx.dtypes[0])
+        if ctx.needs_input_grad[1]:
+            gd = (g_d * grad.to(g_d.dtype)).to(ctx.dtypes[1])
+        return go, gd, None, None, None, None, None, None
+
+
+_RAY_GRAIN = 64  # rays below which one thread renders
+
+
+def render_loss(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, depth: Tensor,
+                rgb: Tensor, truncation: float, color_min_weight: float,
+                weights: tuple[float, float, float, float],
+                seconds: list[float] | None = None) -> Tensor:
+    """The mean loss of rendering rays ``origins + z * dirs`` ((N, 3), camera z = 1
+    directions, samples z (N, S) sorted) against their observed depth (N,) and colour (N, 3):
+    :func:`spslam.render.render_rays` and :func:`spslam.losses.total_loss` (loss weights rgb,
+    depth, sdf, free space) in one pass per ray, with the scene field frozen. Differentiable
+    w.r.t. ``origins`` and ``dirs``: the kernel computes their gradient in the same pass when
+    either requires it, and the backward only scales it. Agrees with the torch code to float
+    rounding.
+
+    ``seconds``, when given, receives the call's wall time split into its forward and backward
+    part (two floats appended)."""
+    split: list[float] = []
+    if origins.shape[0] == 0:
+        loss = (origins.sum() + dirs.sum()) * 0
+    else:
+        loss = _RenderLoss.apply(origins, dirs, z, depth, rgb, tab,
+                                 (float(truncation), float(color_min_weight),
+                                  *map(float, weights)), split)
+    if seconds is not None:
+        seconds += split or [0.0, 0.0]
+    return loss
+
+
+@dataclass
+class FieldGrads:
+    """What :func:`render_grads` returns: the mean loss and its gradients."""
+
+    loss: Tensor
+    g_origins: Tensor
+    """(N, 3), like ``g_dirs``: w.r.t. the rays."""
+    g_dirs: Tensor
+    embeddings: Tensor
+    """(K, E) w.r.t. the corner embeddings; ``features`` (R, C) w.r.t. the tri-plane's."""
+    features: Tensor
+    geo: Tensor
+    """W.r.t. the geometry decoder's weights, packed (:func:`pack_mlp`); ``color`` the colour
+    decoder's."""
+    color: Tensor
+    seconds: list[float]
+    """Wall time of the forward and the backward part."""
+
+
+def render_grads(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, depth: Tensor,
+                 rgb: Tensor, truncation: float, color_min_weight: float,
+                 weights: tuple[float, float, float, float]) -> FieldGrads:
+    """:func:`render_loss` with the field's gradients too (mapping): the loss and its gradient
+    w.r.t. the rays, the embeddings, the tri-plane features and both decoders' weights, the same
+    as the torch code's to float rounding and the same bits for any thread count (the tables'
+    scatter runs in ray and sample order, the decoders' sums per fixed block of rays)."""
+    t0 = time.perf_counter()
+    params = (float(truncation), float(color_min_weight), *map(float, weights))
+    out = _render(tab, origins, dirs, z, depth, rgb, params, True, field_grads=True)
+    split = _wall_split(t0, out["seconds"])
+    t1 = time.perf_counter()
+    inside = torch.nonzero(out["vpos"] >= 0).squeeze(1)
+    coloured = torch.nonzero(out["kept"]).squeeze(1)
+    jobs: list[Callable[[], Tensor]] = [
+        lambda: _table_grad("trilerp", tab.embeddings, tab.vox_rows,
+                            out["vpos"].index_select(0, inside), tab.voxel_size,
+                            out["points"].index_select(0, inside),
+                            out["g_emb"].index_select(0, inside), split=False),
+        lambda: _table_grad("triplane", tab.features, tab.origin, tab.size, tab.cell,
+                            out["points"].index_select(0, coloured),
+                            out["g_feat"].index_select(0, coloured), split=False)]
+    # the two scatters side by side, one thread each (splitting a table's channels over threads
+    # would have them write to the same cache lines)
+    if torch.get_num_threads() > 1:
+        g_emb, g_feat = _pool.get(2).map(lambda job: job(), jobs)
+    else:
+        g_emb, g_feat = (job() for job in jobs)
+    g_dec = out["g_dec"][0].clone()
+    for row in out["g_dec"][1:]:  # blocks in order
+        g_dec += row
+    n_geo = tab.geo.numel()
+    split[1] += time.perf_counter() - t1
+    return FieldGrads(out["loss"].sum(), out["g_origins"], out["g_dirs"], g_emb, g_feat,
+                      g_dec[:n_geo], g_dec[n_geo:], split)
+
+
+def unpack_mlp(packed: Tensor, linears: Sequence[torch.nn.Linear]) -> list[Tensor]:
+    """:func:`pack_mlp`'s inverse: the tensors (weight, bias, weight, bias, ...) shaped as the
+    layers' parameters."""
+    out, k = [], 0
+    for lin in linears:
+        for p in (lin.weight, lin.bias):
+            out.append(packed[k:k + p.numel()].view(p.shape).to(p.dtype))
+            k += p.numel()
+    if k != packed.numel():
+        raise ValueError(f"packed size {packed.numel()} does not match the layers ({k})")
+    return out

@@ -6,8 +6,10 @@
  * calls, so results are the same for any split (the scatter kernels split channels, never
  * points). Compiled without -ffast-math: IEEE semantics, NaN and inf propagate as in torch.
  */
-#include <math.h>
+#include <tgmath.h> /* exp, tanh, floor, fabs of the argument's type */
 #include <stdint.h>
+#include <stdlib.h>
+#include <time.h>
 
 #define COORD_LIMIT (1LL << 20)
 #define BITS 21
@@ -58,6 +60,33 @@ static inline void prefetch_voxel(const int64_t *vox_rows, const int64_t *vpos, 
     }
 }
 
+/* voxel position of one point (see voxel_find); last_key / last_pos cache the last block found
+ * (samples along a ray mostly stay in one block) */
+#define DEFINE_FIND(T, S)                                                                          \
+static inline int64_t find_one_##S(const T *p, T vs, T lim, const int64_t *blocks,                 \
+                                   const int64_t *block_rows, int64_t nblocks,                     \
+                                   const int32_t *slots, int64_t *last_key, int64_t *last_pos) {   \
+    T g[3];                                                                                        \
+    int ok = 1;                                                                                    \
+    for (int a = 0; a < 3; a++) {                                                                  \
+        g[a] = p[a] / vs;                                                                          \
+        if (!isfinite(g[a]) || !(fabs(g[a]) < lim)) ok = 0;                                        \
+    }                                                                                              \
+    if (!ok || nblocks == 0) return -1;                                                            \
+    int64_t b[3];                                                                                  \
+    for (int a = 0; a < 3; a++) b[a] = (int64_t)floor(g[a]);                                       \
+    int64_t key = pack_key(b[0] >> BLOCK_SHIFT, b[1] >> BLOCK_SHIFT, b[2] >> BLOCK_SHIFT);         \
+    if (key != *last_key) {                                                                        \
+        *last_key = key;                                                                           \
+        *last_pos = find_sorted(blocks, nblocks, key);                                             \
+    }                                                                                              \
+    if (*last_pos < 0) return -1;                                                                  \
+    int64_t cell = ((b[0] & BLOCK_MASK) * 8 + (b[1] & BLOCK_MASK)) * 8 + (b[2] & BLOCK_MASK);      \
+    return (int64_t)slots[block_rows[*last_pos] * CELLS + cell];                                   \
+}
+DEFINE_FIND(float, f)
+DEFINE_FIND(double, d)
+
 #define DEFINE_KERNELS(T, S)                                                                       \
 /* voxel position (in the voxel index) of each point, -1 where the voxel is not complete or        \
  * the point not finite / out of range */                                                          \
@@ -66,27 +95,9 @@ void voxel_find_##S(const T *pts, int64_t lo, int64_t hi, double voxel_size,    
                     const int32_t *slots, int64_t *out) {                                          \
     const T vs = (T)voxel_size, lim = (T)(COORD_LIMIT - 2);                                        \
     int64_t last_key = -1, last_pos = -1; /* packed keys are non-negative */                       \
-    for (int64_t n = lo; n < hi; n++) {                                                            \
-        T g[3];                                                                                    \
-        int ok = 1;                                                                                \
-        for (int a = 0; a < 3; a++) {                                                              \
-            g[a] = pts[3 * n + a] / vs;                                                            \
-            if (!isfinite(g[a]) || !(fabs(g[a]) < lim)) ok = 0;                                    \
-        }                                                                                          \
-        out[n] = -1;                                                                               \
-        if (!ok || nblocks == 0) continue;                                                         \
-        int64_t b[3];                                                                              \
-        for (int a = 0; a < 3; a++) b[a] = (int64_t)floor(g[a]);                                   \
-        int64_t key = pack_key(b[0] >> BLOCK_SHIFT, b[1] >> BLOCK_SHIFT, b[2] >> BLOCK_SHIFT);     \
-        if (key != last_key) { /* samples along a ray mostly stay in one block */                  \
-            last_key = key;                                                                        \
-            last_pos = find_sorted(blocks, nblocks, key);                                          \
-        }                                                                                          \
-        int64_t pos = last_pos;                                                                    \
-        if (pos < 0) continue;                                                                     \
-        int64_t cell = ((b[0] & BLOCK_MASK) * 8 + (b[1] & BLOCK_MASK)) * 8 + (b[2] & BLOCK_MASK);  \
-        out[n] = (int64_t)slots[block_rows[pos] * CELLS + cell];                                   \
-    }                                                                                              \
+    for (int64_t n = lo; n < hi; n++)                                                              \
+        out[n] = find_one_##S(pts + 3 * n, vs, lim, blocks, block_rows, nblocks, slots,            \
+                              &last_key, &last_pos);                                               \
 }                                                                                                  \
                                                                                                    \
 /* trilinear weights w[8] (corner order a*4 + b*2 + c) and their derivatives dw[8][3] */           \
@@ -298,3 +309,25 @@ void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *siz
 
 DEFINE_KERNELS(float, f)
 DEFINE_KERNELS(double, d)
+
+
+static inline double now_seconds(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+}
+
+/* the fused renderer and loss (render.inc), once per scalar type */
+#define FN__(a, b) a##_##b
+#define FN_(a, b) FN__(a, b)
+#define FN(name) FN_(name, SUF)
+#define T float
+#define SUF f
+#include "render.inc"
+#undef T
+#undef SUF
+#define T double
+#define SUF d
+#include "render.inc"
+#undef T
+#undef SUF

@@ -198,7 +198,7 @@ def test_usable_only_for_cpu_float_tensors():
 
 def test_build_is_cached_by_source(tmp_path, monkeypatch):
     monkeypatch.setenv("SPSLAM_NATIVE_DIR", str(tmp_path))
-    src = native._SOURCE.read_bytes()
+    src = native.source_bytes()
     lib = native._build(src)
     assert lib.is_file() and lib.parent == tmp_path
     mtime = lib.stat().st_mtime_ns

@@ -45,6 +45,17 @@ def slam_pass(tmp_path_factory):
     return K, slam.state_dict()
 
 
+def stored_frame(slam, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(colour (36, 48, 3), depth (36, 48)) of frame k's stored pixels as a sparse frame (zero
+    elsewhere)."""
+    uv, rgb, d = slam.pixeldb.frame_pixels(k)
+    depth = torch.zeros(36, 48)
+    colour = torch.zeros(36, 48, 3)
+    depth[uv[:, 1], uv[:, 0]] = d
+    colour[uv[:, 1], uv[:, 0]] = rgb
+    return colour, depth
+
+
 def _setup(slammed, extra=()):
     K, state = slammed
     cfg = load_recipe("synthetic", FAST + list(extra))

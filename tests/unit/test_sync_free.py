@@ -9,7 +9,7 @@ import spslam.gather as gather
 from spslam.mapping import JointOptimisation
 from spslam.selection import select_frames
 from spslam.tracking import frame_loss, track_frame
-from tests.unit.test_refine import _setup, slam_pass
+from tests.unit.test_refine import _setup, slam_pass, stored_frame
 
 
 @pytest.fixture(scope="module")
@@ -57,12 +57,8 @@ def test_mapping_loss_and_gradients_match(slammed, dense):
 
 def test_tracking_matches(slammed, dense):
     cfg, K, slam = _setup(slammed)
-    # the last frame's stored pixels as a sparse frame
-    uv, rgb, d = slam.pixeldb.frame_pixels(slam.num_frames - 1)
-    depth = torch.zeros(36, 48)
-    colour = torch.zeros(36, 48, 3)
-    depth[uv[:, 1], uv[:, 0]] = d
-    colour[uv[:, 1], uv[:, 0]] = rgb
+    colour, depth = stored_frame(slam, slam.num_frames - 1)
+    uv = slam.pixeldb.frame_pixels(slam.num_frames - 1)[0]
     init = slam.poses[slam.num_frames - 1].clone()
     out = {}
     for flag in (False, True):
