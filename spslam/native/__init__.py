@@ -473,6 +473,8 @@ def render_grads(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, de
     w.r.t. the rays, the embeddings, the tri-plane features and both decoders' weights, the same
     as the torch code's to float rounding and the same bits for any thread count (the tables'
     scatter runs in ray and sample order, the decoders' sums per fixed block of rays)."""
+    if origins.shape[0] == 0:
+        raise ValueError("render_grads needs at least one ray")
     t0 = time.perf_counter()
     params = (float(truncation), float(color_min_weight), *map(float, weights))
     out = _render(tab, origins, dirs, z, depth, rgb, params, True, field_grads=True)
