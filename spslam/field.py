@@ -36,8 +36,8 @@ from .volume import (
     unpack_keys,
 )
 
-__all__ = ["SceneField", "IntegrateStats", "mlp", "point_features", "POINT_FEATURES",
-           "geometry_decoder"]
+__all__ = ["SceneField", "IntegrateStats", "mlp", "mlp_linears", "point_features",
+           "POINT_FEATURES", "geometry_decoder"]
 
 POINT_FEATURES = {"world": 3, "periodic": 6, "none": 0}
 """Width of the point input of the geometry decoder for each ``decoder.point_input``."""
@@ -65,7 +65,7 @@ def geometry_decoder(embed_dim: int, hidden: int, layers: int, point_input: str)
     return mlp(embed_dim + POINT_FEATURES[point_input], hidden, layers, 1)
 
 
-def _linears(seq: nn.Module) -> list[nn.Linear] | None:
+def mlp_linears(seq: nn.Module) -> list[nn.Linear] | None:
     """The Linear layers of a :func:`mlp` stack (Linear, ReLU, ..., Linear), else None."""
     mods = list(seq.children()) if isinstance(seq, nn.Sequential) else []
     if not mods or len(mods) % 2 != 1:
@@ -285,7 +285,7 @@ class SceneField(nn.Module):
         emb, feat = self.volume.embeddings, self.triplane.features
         if not native.usable(emb, feat) or sync_free(emb) or self.point_input != "none":
             return None
-        geo, col = _linears(self.geo_decoder), _linears(self.color_decoder)
+        geo, col = mlp_linears(self.geo_decoder), mlp_linears(self.color_decoder)
         if geo is None or col is None or len(geo) != len(col) or len(geo) > 9:
             return None
         hidden = geo[0].out_features if len(geo) > 1 else 0

@@ -19,6 +19,7 @@ from torch import Tensor
 
 from spslam import native
 from spslam.config import Config, LearningRates
+from spslam.field import mlp_linears
 from spslam.geometry import pixel_rays
 from spslam.losses import total_loss
 from spslam.pixeldb import PixelDB
@@ -132,7 +133,7 @@ class JointOptimisation:
         grads: dict[int, Tensor] = {id(field.volume.embeddings): res.embeddings,
                                     id(field.triplane.features): res.features}
         for seq, packed in ((field.geo_decoder, res.geo), (field.color_decoder, res.color)):
-            layers = [m for m in seq.children() if isinstance(m, torch.nn.Linear)]
+            layers = mlp_linears(seq) or []  # render_tables checked they are mlp() stacks
             for p, g in zip((q for lin in layers for q in (lin.weight, lin.bias)),
                             native.unpack_mlp(packed, layers), strict=True):
                 grads[id(p)] = g
