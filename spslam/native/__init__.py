@@ -418,7 +418,9 @@ class _RenderLoss(torch.autograd.Function):
         return go, gd, None, None, None, None, None, None
 
 
-_RAY_GRAIN = 64  # rays below which one thread renders
+_RAY_GRAIN = 64
+"""Rays below which one thread renders; also the block of rays whose decoder gradients mapping
+sums together (blocks in order, so the sums do not depend on the thread split)."""
 
 
 def render_loss(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, depth: Tensor,
