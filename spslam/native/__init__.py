@@ -80,8 +80,12 @@ def _build(src: bytes) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
     try:
-        subprocess.run([cc, *_FLAGS, "-o", tmp, str(_SOURCE), "-lm"], check=True,
-                       capture_output=True, timeout=120)
+        try:
+            subprocess.run([cc, *_FLAGS, "-o", tmp, str(_SOURCE), "-lm"], check=True,
+                           capture_output=True, timeout=120)
+        except subprocess.CalledProcessError:  # no x86-64-v3 clones here: one baseline build
+            subprocess.run([cc, *_FLAGS, "-DSPSLAM_NO_CLONES", "-o", tmp, str(_SOURCE), "-lm"],
+                           check=True, capture_output=True, timeout=120)
         os.replace(tmp, lib)
     finally:
         if os.path.exists(tmp):

@@ -11,6 +11,16 @@
 #include <stdlib.h>
 #include <time.h>
 
+/* CLONED: a function compiled twice, for x86-64-v3 (AVX2 and FMA) and for the baseline, the
+ * clone run chosen when the library loads, by the CPU's features. With -DSPSLAM_NO_CLONES (the
+ * fallback build of spslam/native/__init__.py: another architecture, or a compiler without that
+ * target) it is one baseline function. */
+#ifdef SPSLAM_NO_CLONES
+#define CLONED
+#else
+#define CLONED __attribute__((target_clones("arch=x86-64-v3", "default")))
+#endif
+
 #define COORD_LIMIT (1LL << 20)
 #define BITS 21
 #define BLOCK_SHIFT 3

@@ -25,7 +25,7 @@
 /* out[0:width] = sum over j in order of coef[j] * rows[j * width : (j + 1) * width]: the
  * product of a vector and a row-major matrix, vectorised over the width (accumulators in
  * registers at the decoders' default width, 32) */
-__attribute__((target_clones("avx2,fma", "default")))
+CLONED
 static void FN(vec_mat)(const T *restrict coef, const T *restrict rows, int64_t n,
                         int64_t width, T *restrict out) {
     if (width == 32) {
@@ -47,7 +47,7 @@ static void FN(vec_mat)(const T *restrict coef, const T *restrict rows, int64_t 
 
 /* gW (rows x cols, then the bias, rows) += g (rows) outer x (cols), and the bias += g: a layer's
  * weight and bias gradient */
-__attribute__((target_clones("avx2,fma", "default")))
+CLONED
 static void FN(outer_add)(const T *restrict g, int64_t rows, const T *restrict x, int64_t cols,
                           T *restrict gW) {
     T *restrict gb = gW + rows * cols;
@@ -61,7 +61,7 @@ static void FN(outer_add)(const T *restrict g, int64_t rows, const T *restrict x
 
 /* vec_mat of two coefficient vectors at once (c1, o1 NULL: just the first): each row is read
  * once for both, and each output's sum runs in the same order as vec_mat's */
-__attribute__((target_clones("avx2,fma", "default")))
+CLONED
 static void FN(vec_mat2)(const T *restrict c0, const T *restrict c1, const T *restrict rows,
                          int64_t n, int64_t width, T *restrict o0, T *restrict o1) {
     if (!c1) {
@@ -95,7 +95,7 @@ static void FN(vec_mat2)(const T *restrict c0, const T *restrict c1, const T *re
 }
 
 /* outer_add of two samples (g1 NULL: one), the first's terms added first into every element */
-__attribute__((target_clones("avx2,fma", "default")))
+CLONED
 static void FN(outer_add2)(const T *restrict g0, const T *restrict g1, int64_t rows,
                            const T *restrict x0, const T *restrict x1, int64_t cols,
                            T *restrict gW) {

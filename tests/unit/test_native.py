@@ -2,6 +2,9 @@
 gradients to float rounding, float64 gradchecks, the same bits for any thread split, and the
 build cache."""
 
+import ctypes
+import subprocess
+
 import pytest
 import torch
 from torch.autograd import gradcheck
@@ -204,3 +207,29 @@ def test_build_is_cached_by_source(tmp_path, monkeypatch):
     mtime = lib.stat().st_mtime_ns
     assert native._build(src) == lib and lib.stat().st_mtime_ns == mtime
     assert [f.name for f in tmp_path.iterdir()] == [lib.name]  # no temporary left behind
+
+
+def test_without_the_clones_the_build_falls_back_to_one_baseline_build(tmp_path, monkeypatch):
+    """Where the x86-64-v3 clones do not compile (another architecture, an older compiler) the
+    build is retried without them; that library computes what the cloned one does, to float
+    rounding."""
+    monkeypatch.setenv("SPSLAM_NATIVE_DIR", str(tmp_path))
+    real, calls = subprocess.run, []
+
+    def run(cmd, **kw):
+        calls.append(cmd)
+        if "-DSPSLAM_NO_CLONES" not in cmd:
+            raise subprocess.CalledProcessError(1, cmd)
+        return real(cmd, **kw)
+
+    monkeypatch.setattr(native.subprocess, "run", run)
+    lib = native._build(native.source_bytes())
+    assert len(calls) == 2 and lib.is_file()
+    assert [f.name for f in tmp_path.iterdir()] == [lib.name]
+    vol, p = _volume(), _points(3000)
+    want = _query(vol, p, True)
+    monkeypatch.setitem(native._state, "lib", native._declare(ctypes.CDLL(str(lib))))
+    got = _query(vol, p, True)
+    assert torch.equal(got[1], want[1]) and torch.equal(got[2], want[2])
+    for a, b in zip((got[0], got[3], got[4]), (want[0], want[3], want[4]), strict=True):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
