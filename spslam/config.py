@@ -155,10 +155,11 @@ class RenderConfig(Checked):
     (:func:`spslam.native.render_loss`: the same loss and pose gradient to float rounding, about
     1.5 times faster per iteration) where it applies (the CPU with the C kernels, decoders of
     :func:`spslam.field.mlp` with no point input); False: the torch code."""
-    fused_mapping: bool = False
+    fused_mapping: bool = True
     """Mapping and refinement too (:func:`spslam.native.render_grads`: the field's and poses'
-    gradients, equal to the torch code's to float rounding). Off by default: measured no faster
-    than the torch code there (README, "Speed on the CPU")."""
+    gradients, equal to the torch code's to float rounding; about 1.15 times faster per
+    iteration, README, "Speed on the CPU"), where it applies as for ``fused``; False: the torch
+    code."""
 
 
 @dataclass(frozen=True)
