@@ -155,11 +155,11 @@ class RenderConfig(Checked):
     (:func:`spslam.native.render_loss`: the same loss and pose gradient to float rounding, about
     1.5 times faster per iteration) where it applies (the CPU with the C kernels, decoders of
     :func:`spslam.field.mlp` with no point input); False: the torch code."""
-    fused_mapping: bool = True
+    fused_mapping: bool = False
     """Mapping and refinement too (:func:`spslam.native.render_grads`: the field's and poses'
     gradients, equal to the torch code's to float rounding; about 1.15 times faster per
-    iteration, README, "Speed on the CPU"), where it applies as for ``fused``; False: the torch
-    code."""
+    iteration), where it applies as for ``fused``. Off by default: on the clean generated scene
+    the slam pass with it was less accurate in six seeds of six (README, "Speed on the CPU")."""
 
 
 @dataclass(frozen=True)
