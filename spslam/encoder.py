@@ -105,10 +105,14 @@ def frame_points(depth: Tensor, K: Tensor, T: Tensor, min_depth: float, max_dept
     """
     dev = depth.device
     depth = depth.to(torch.float32)
-    pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth)
     s = max(int(pixel_stride), 1)
-    nrm = normals_from_depth(pts, normal_radius_px, valid, stride=s)
-    pts, valid = pts[::s, ::s], valid[::s, ::s]
+    if normal_radius_px % s == 0:  # the differences' neighbours are strided pixels themselves
+        pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth, stride=s)
+        nrm = normals_from_depth(pts, normal_radius_px // s, valid)
+    else:
+        pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth)
+        nrm = normals_from_depth(pts, normal_radius_px, valid, stride=s)
+        pts, valid = pts[::s, ::s], valid[::s, ::s]
     keep = valid & (nrm.abs().sum(-1) > 0)
     R, t = pose_to_rt(T.to(dev, torch.float32))
     return pts[keep] @ R.transpose(0, 1) + t, nrm[keep] @ R.transpose(0, 1)

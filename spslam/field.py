@@ -30,7 +30,6 @@ from .triplane import Triplane
 from .volume import (
     CORNER_OFFSETS,
     SparseVolume,
-    dilate_keys,
     pack_coords,
     point_voxels,
     unpack_keys,
@@ -209,9 +208,8 @@ class SceneField(nn.Module):
             keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,
                                                 e.full_weight_points)
             n_new = vol.fuse(keys, codes, weights, fusion=v.fusion, mode=v.fusion_mode)
-        band = dilate_keys(corners[fresh], v.band_voxels)
         std = e.init_std if e.init == "normal" else 0.0
-        n_new += vol.allocate(band, std, generator)
+        n_new += vol.allocate_band(corners[fresh], v.band_voxels, std, generator)
         vol.banded[vol.lookup(corners[fresh])[0]] = True
         if v.band_init == "projective" and e.init != "normal":
             self._settle_band(depth.to(dev), K, T, keys, codes, cfg)

@@ -140,24 +140,32 @@ def _valid_depth(depth: Tensor, min_depth: float, max_depth: float) -> Tensor:
 
 
 def depth_to_camera_points(depth: Tensor, K: Tensor, min_depth: float = 0.0,
-                           max_depth: float = float("inf")) -> tuple[Tensor, Tensor]:
+                           max_depth: float = float("inf"), stride: int = 1
+                           ) -> tuple[Tensor, Tensor]:
     """Camera-frame point image of a depth map.
 
     Args:
         depth: (H, W) z-depth in metres; readings <= min_depth (at least 0), > max_depth or not
             finite are invalid.
         K: (3, 3) intrinsics.
+        stride: the points of every ``stride``-th pixel per axis only: ``[::stride, ::stride]``
+            of the stride-1 result, bit for bit.
     Returns:
-        points (H, W, 3) in the camera frame (zeros where invalid), valid (H, W) bool.
+        points (H, W, 3) in the camera frame (zeros where invalid), valid (H, W) bool; with a
+        stride (ceil(H / stride), ceil(W / stride), ...).
     """
     if not isinstance(depth, Tensor) or depth.ndim != 2:
         raise ValueError(f"depth must have shape (H, W), got {getattr(depth, 'shape', depth)}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
     _check_K(K)
     H, W = depth.shape
+    depth = depth[::stride, ::stride]
     valid = _valid_depth(depth, min_depth, max_depth)
     z = torch.where(valid, depth, torch.zeros_like(depth))
-    v, u = torch.meshgrid(torch.arange(H, device=depth.device, dtype=depth.dtype),
-                          torch.arange(W, device=depth.device, dtype=depth.dtype), indexing="ij")
+    v, u = torch.meshgrid(torch.arange(0, H, stride, device=depth.device, dtype=depth.dtype),
+                          torch.arange(0, W, stride, device=depth.device, dtype=depth.dtype),
+                          indexing="ij")
     K = K.to(depth)
     x = (u - K[0, 2]) / K[0, 0] * z
     y = (v - K[1, 2]) / K[1, 1] * z

@@ -159,6 +159,11 @@ class SparseVolume(nn.Module):
 
     # ----------------------------------------------------------------- growth
     def _append(self, keys: Tensor, codes: Tensor, weights: Tensor) -> None:
+        """Append corners (``keys`` unique, none allocated yet) and update the lookup index."""
+        n_old = self.num_corners
+        merged = None
+        if self._sorted_keys.numel() == n_old:  # the index is current: merge the new keys in
+            merged = native.merge_sorted(self._sorted_keys, self._sorted_rows, keys.long(), n_old)
         emb = self.embeddings.detach()
         self.embeddings = nn.Parameter(torch.cat([emb, codes.to(emb)], dim=0),
                                        requires_grad=self.embeddings.requires_grad)
@@ -168,7 +173,10 @@ class SparseVolume(nn.Module):
         self.banded = torch.cat([self.banded, self.banded.new_zeros(keys.numel())])
         self.settled = torch.cat([self.settled, weights.to(self.weights) > 0])
         self._pending.append(keys.long())
-        self._reindex()
+        if merged is None:
+            self._reindex()
+        else:
+            self._sorted_keys, self._sorted_rows = merged
 
     @torch.no_grad()
     def fuse(self, keys: Tensor, codes: Tensor, weights: Tensor, fusion: bool = True,
@@ -227,7 +235,24 @@ class SparseVolume(nn.Module):
         the CPU ``generator`` (in sorted key order). Returns the number of corners appended."""
         keys = torch.unique(keys.to(self.keys.device).long().reshape(-1))
         _, found = self.lookup(keys)
-        new = keys[~found]
+        return self._append_zero(keys[~found], init_std, generator)
+
+    @torch.no_grad()
+    def allocate_band(self, keys: Tensor, radius: int, init_std: float = 0.0,
+                      generator: torch.Generator | None = None) -> int:
+        """``allocate(dilate_keys(keys, radius), init_std, generator)``: the same corners
+        appended in the same order, found on the CPU by sorted merges in C
+        (:func:`spslam.native.dilate_missing`) instead of sorting every shifted copy."""
+        keys = torch.unique(keys.to(self.keys.device).long().reshape(-1))
+        new = native.dilate_missing(keys, int(radius), self._sorted_keys)
+        if new is None:
+            return self.allocate(dilate_keys(keys, radius), init_std, generator)
+        return self._append_zero(new, init_std, generator)
+
+    def _append_zero(self, new: Tensor, init_std: float, generator: torch.Generator | None
+                     ) -> int:
+        """Append the missing corners ``new`` (sorted) with zero weight and a zero (or drawn)
+        embedding; returns their number."""
         if new.numel():
             emb = torch.zeros(new.numel(), self.embed_dim)
             if init_std > 0:

@@ -40,7 +40,8 @@ from torch import Tensor
 from ..threads import GrowingPool
 
 __all__ = ["available", "usable", "set_enabled", "use", "voxel_find", "trilerp", "triplane",
-           "render_loss", "render_grads", "FieldGrads", "RenderTables", "pack_mlp", "unpack_mlp"]
+           "render_loss", "render_grads", "FieldGrads", "RenderTables", "pack_mlp", "unpack_mlp",
+           "dilate_missing", "merge_sorted"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _INCLUDES = (Path(__file__).with_name("render.inc"),)
@@ -129,6 +130,11 @@ def _declare(lib):
         for s in ("f", "d"):
             fn = getattr(lib, f"{name}_{s}")
             fn.argtypes, fn.restype = args, None
+    # key sets (no scalar type): in, n, radius, shift bits, out; in, n, sorted, m, out
+    for name, args in (("keys_dilate_axis", [P, N, N, N, P]), ("keys_missing", [P, N, P, N, P])):
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = args, N
+    lib.keys_merge.argtypes, lib.keys_merge.restype = [P, P, N, P, P, N, P, P], None
     return lib
 
 
@@ -200,6 +206,60 @@ def voxel_find(points: Tensor, voxel_size: float, blocks: Tensor, block_rows: Te
                                            _ptr(block_rows), blocks.numel(), _ptr(slots),
                                            _ptr(out)))
     return out
+
+
+# ----------------------------------------------------------------------------- key sets
+def dilate_missing(keys: Tensor, radius: int, existing: Tensor) -> Tensor | None:
+    """The sorted keys of all corners within ``radius`` (per axis, a cube) of ``keys`` (sorted,
+    unique, int64) that are not in ``existing`` (sorted int64): what
+    ``dilate_keys(keys, radius)`` minus ``existing`` gives (:mod:`spslam.volume`), in one
+    sorted merge per axis instead of three sorts of all the shifted copies. None where the
+    kernels do not apply (off, not compiled, not CPU int64 tensors) or a corner lies within
+    ``radius`` of the key range's edge: the caller's torch code then runs (and raises there)."""
+    if not _state["enabled"] or radius < 0 or 2 * radius + 1 > 64:
+        return None
+    if any(t.device.type != "cpu" or t.dtype != torch.int64 for t in (keys, existing)):
+        return None
+    lib = _load()
+    if lib is None:
+        return None
+    cur = keys.contiguous()
+    for bits in (0, 21, 42):  # k, j, i (spslam.keys: k in the lowest 21 bits)
+        if radius == 0 or cur.numel() == 0:
+            break
+        out = torch.empty(cur.numel() * (2 * radius + 1), dtype=torch.int64)
+        n = lib.keys_dilate_axis(_ptr(cur), cur.numel(), radius, bits, _ptr(out))
+        if n < 0:
+            return None
+        cur = out[:n]
+    existing = existing.contiguous()
+    out = torch.empty(cur.numel(), dtype=torch.int64)
+    n = lib.keys_missing(_ptr(cur), cur.numel(), _ptr(existing), existing.numel(), _ptr(out))
+    return out[:n].clone()
+
+
+def merge_sorted(keys: Tensor, rows: Tensor, add: Tensor, first_row: int
+                 ) -> tuple[Tensor, Tensor] | None:
+    """The sorted keys and their rows after appending ``add`` (unique keys, none in ``keys``,
+    given rows ``first_row, first_row + 1, ...``) to a table indexed by ``keys`` (sorted) and
+    ``rows``: what sorting all keys again gives (keys are unique, so the order is), in one
+    merge. None where the kernels do not apply (the caller sorts)."""
+    if not _state["enabled"] or any(t.device.type != "cpu" or t.dtype != torch.int64
+                                    for t in (keys, rows, add)):
+        return None
+    lib = _load()
+    if lib is None:
+        return None
+    order = torch.argsort(add)  # appended rows keep their given order; the index sorts them
+    add_sorted = add.index_select(0, order).contiguous()
+    add_rows = (order + int(first_row)).contiguous()
+    keys, rows = keys.contiguous(), rows.contiguous()
+    m, n = keys.numel(), add.numel()
+    out_k = torch.empty(m + n, dtype=torch.int64)
+    out_r = torch.empty(m + n, dtype=torch.int64)
+    lib.keys_merge(_ptr(keys), _ptr(rows), m, _ptr(add_sorted), _ptr(add_rows), n, _ptr(out_k),
+                   _ptr(out_r))
+    return out_k, out_r
 
 
 # ----------------------------------------------------------------------------- lookups

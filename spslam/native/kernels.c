@@ -321,6 +321,86 @@ DEFINE_KERNELS(float, f)
 DEFINE_KERNELS(double, d)
 
 
+/* ------------------------------------------------------------------ key sets (integration)
+ * Sorted int64 corner keys (spslam/keys.py: 21 bits per axis, k lowest). A cube dilation is
+ * separable: along one axis it is the union of the 2r + 1 copies of the sorted set shifted by
+ * d * step (step 1 for k, 2^21 for j, 2^42 for i), a merge of sorted lists, with no hashing or
+ * sorting. The result is the same sorted unique set as the torch code's unique of all shifts. */
+
+/* The union of in[0..n) + d * step for d in [-r, r], sorted and unique, into out (room for
+ * n * (2r + 1)); returns its length, or -1 when a shift would leave an axis's 21-bit field
+ * (field = (key >> shift_bits) & 0x1FFFFF must stay in [0, 2^21)). in is sorted and unique. */
+int64_t keys_dilate_axis(const int64_t *in, int64_t n, int64_t r, int64_t shift_bits,
+                         int64_t *out) {
+    const int64_t step = (int64_t)1 << shift_bits, mask = ((int64_t)1 << BITS) - 1;
+    if (n == 0) return 0;
+    for (int64_t q = 0; q < n; q++) {
+        int64_t f = (in[q] >> shift_bits) & mask;
+        if (f - r < 0 || f + r > mask) return -1;
+    }
+    int64_t pos[64];
+    const int64_t m = 2 * r + 1;
+    if (m > 64) return -1;
+    for (int64_t d = 0; d < m; d++) pos[d] = 0;
+    int64_t count = 0, last = 0;
+    for (;;) {
+        int64_t best = INT64_MAX;
+        int any = 0;
+        for (int64_t d = 0; d < m; d++) {
+            if (pos[d] < n) {
+                int64_t v = in[pos[d]] + (d - r) * step;
+                if (!any || v < best) best = v;
+                any = 1;
+            }
+        }
+        if (!any) break;
+        for (int64_t d = 0; d < m; d++)
+            if (pos[d] < n && in[pos[d]] + (d - r) * step == best) pos[d]++;
+        if (count == 0 || best != last) out[count++] = best;
+        last = best;
+    }
+    return count;
+}
+
+/* The keys of in[0..n) (sorted, unique) absent from sorted[0..m) (sorted), in order, into out;
+ * returns their number. A galloping walk: O(n log(m / n)) for a small set in a large one. */
+int64_t keys_missing(const int64_t *in, int64_t n, const int64_t *sorted, int64_t m,
+                     int64_t *out) {
+    int64_t j = 0, count = 0;
+    for (int64_t q = 0; q < n; q++) {
+        const int64_t key = in[q];
+        if (j < m && sorted[j] < key) { /* gallop to a bound, then bisect */
+            int64_t lo = j, step = 1, hi = j + 1;
+            while (hi < m && sorted[hi] < key) { lo = hi; step <<= 1; hi = j + step; }
+            if (hi > m) hi = m;
+            lo++; /* sorted[lo - 1] < key */
+            while (lo < hi) {
+                int64_t mid = lo + (hi - lo) / 2;
+                if (sorted[mid] < key) lo = mid + 1; else hi = mid;
+            }
+            j = lo;
+        }
+        if (j >= m || sorted[j] != key) out[count++] = key;
+    }
+    return count;
+}
+
+
+/* The sorted union of sorted[0..m) (their rows in rows[0..m)) and the new keys add[0..n)
+ * (sorted, none of them in sorted; rows first_row, first_row + 1, ... in their given order),
+ * into out_keys / out_rows (room for m + n): the volume's lookup index after an append. */
+void keys_merge(const int64_t *sorted, const int64_t *rows, int64_t m, const int64_t *add,
+                const int64_t *add_rows, int64_t n, int64_t *out_keys, int64_t *out_rows) {
+    int64_t i = 0, j = 0, o = 0;
+    while (i < m && j < n) {
+        if (sorted[i] < add[j]) { out_keys[o] = sorted[i]; out_rows[o++] = rows[i++]; }
+        else { out_keys[o] = add[j]; out_rows[o++] = add_rows[j++]; }
+    }
+    while (i < m) { out_keys[o] = sorted[i]; out_rows[o++] = rows[i++]; }
+    while (j < n) { out_keys[o] = add[j]; out_rows[o++] = add_rows[j++]; }
+}
+
+
 static inline double now_seconds(void) {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);

@@ -19,6 +19,7 @@ from spslam.encoder import (
     sidecar,
 )
 from spslam.field import geometry_decoder
+from spslam.geometry import depth_to_camera_points, normals_from_depth, pose_to_rt
 from spslam.hashing import sha256_file
 from spslam.volume import CORNER_OFFSETS, pack_coords
 
@@ -216,6 +217,27 @@ def test_frame_points_back_project_a_plane():
     p2, _ = frame_points(torch.full((24, 32), 2.0), K, T, 0.1, 10.0, 2, pixel_stride=2)
     assert p2.shape[0] == 10 * 14
     assert frame_points(torch.zeros(24, 32), K, T, 0.1, 10.0, 2)[0].shape == (0, 3)
+
+
+@pytest.mark.parametrize("radius,stride", [(2, 2), (4, 2), (3, 3), (2, 1)])
+def test_frame_points_strided_shortcut_equals_the_full_resolution_path(radius, stride):
+    """Where the normals' neighbours are strided pixels themselves (radius a multiple of the
+    stride) only those pixels are back-projected: the points and normals of the full-resolution
+    point image, bit for bit."""
+    g = torch.Generator().manual_seed(radius)
+    depth = 1.0 + torch.rand(40, 52, generator=g)
+    depth[torch.rand(40, 52, generator=g) < 0.05] = 0.0
+    K = torch.tensor([[50.0, 0, 25.5], [0, 50.0, 19.5], [0, 0, 1]])
+    T = torch.tensor([0.1, -0.2, 0.3, 0.1, 0.2, 0.3, 0.927])
+    T[3:] = T[3:] / T[3:].norm()
+    pts, nrm = frame_points(depth, K, T, 0.1, 1.8, radius, stride)
+    full, valid = depth_to_camera_points(depth, K, 0.1, 1.8)
+    want_n = normals_from_depth(full, radius, valid, stride=stride)
+    keep = valid[::stride, ::stride] & (want_n.abs().sum(-1) > 0)
+    R, t = pose_to_rt(T)
+    assert keep.sum() > 30
+    assert torch.equal(pts, full[::stride, ::stride][keep] @ R.transpose(0, 1) + t)
+    assert torch.equal(nrm, want_n[keep] @ R.transpose(0, 1))
 
 
 def test_seeded_init_device_independent_values():

@@ -202,6 +202,18 @@ def test_normals_strided_equal_full_resolution_subsampled(stride, radius, shape)
     with pytest.raises(ValueError):
         normals_from_depth(pts, radius, valid, stride=0)
 
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_strided_points_equal_full_resolution_subsampled(stride):
+    g = torch.Generator().manual_seed(stride)
+    depth = 1.0 + torch.rand(37, 50, generator=g)
+    depth[torch.rand(37, 50, generator=g) < 0.1] = 0.0
+    full, valid = depth_to_camera_points(depth, K, 0.1, 1.9)
+    pts, vs = depth_to_camera_points(depth, K, 0.1, 1.9, stride=stride)
+    assert torch.equal(pts, full[::stride, ::stride]) and torch.equal(vs, valid[::stride, ::stride])
+    with pytest.raises(ValueError):
+        depth_to_camera_points(depth, K, stride=0)
+
+
 def test_normals_invalid_and_empty():
     depth = torch.full((10, 12), 1.5)
     depth[5, 6] = 0.0

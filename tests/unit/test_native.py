@@ -233,3 +233,58 @@ def test_without_the_clones_the_build_falls_back_to_one_baseline_build(tmp_path,
     assert torch.equal(got[1], want[1]) and torch.equal(got[2], want[2])
     for a, b in zip((got[0], got[3], got[4]), (want[0], want[3], want[4]), strict=True):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("radius", [0, 1, 3])
+def test_dilate_missing_equals_the_torch_dilation_minus_the_existing_keys(radius):
+    g = torch.Generator().manual_seed(radius)
+    for n in (1, 7, 900):
+        keys = torch.unique(pack_coords(torch.randint(-30, 30, (n, 3), generator=g)))
+        existing = torch.unique(pack_coords(torch.randint(-34, 34, (30000, 3), generator=g)))
+        want = dilate_keys(keys, radius)
+        want = want[~torch.isin(want, existing)]
+        got = native.dilate_missing(keys, radius, existing)
+        assert got is not None and torch.equal(got, want)
+    empty = torch.zeros(0, dtype=torch.int64)
+    assert torch.equal(native.dilate_missing(keys, radius, empty), dilate_keys(keys, radius))
+    assert native.dilate_missing(empty, radius, existing).numel() == 0
+
+
+def test_dilate_missing_leaves_the_key_range_edge_to_the_torch_code():
+    """A corner within the radius of the packed range's edge (about 42 km out at 4 cm voxels):
+    no result, so the caller's torch code runs and raises its error there."""
+    edge = pack_coords(torch.tensor([[(1 << 20) - 2, 0, 0]]))
+    assert native.dilate_missing(edge, 3, torch.zeros(0, dtype=torch.int64)) is None
+    with pytest.raises(ValueError, match="out of range"):
+        dilate_keys(edge, 3)
+    with native.use(False):
+        assert native.dilate_missing(edge[:0], 1, edge[:0]) is None
+
+
+def test_allocate_band_appends_what_allocate_of_the_dilation_appends():
+    """The same corners in the same rows, and with a drawn init the same draws."""
+    for std in (0.0, 0.1):
+        a, b = _volume(), _volume()
+        g = torch.Generator().manual_seed(5)
+        keys = pack_coords(torch.randint(-10, 10, (400, 3), generator=g)).repeat(2)  # duplicates
+        na = a.allocate(dilate_keys(keys, 2), std, torch.Generator().manual_seed(1))
+        nb = b.allocate_band(keys, 2, std, torch.Generator().manual_seed(1))
+        assert na == nb > 0
+        assert torch.equal(a.keys, b.keys) and torch.equal(a.embeddings, b.embeddings)
+        assert torch.equal(a.weights, b.weights) and torch.equal(a._sorted_rows, b._sorted_rows)
+        assert b.allocate_band(keys, 2) == 0
+
+
+def test_appending_merges_the_lookup_index_as_a_full_sort_would_build_it():
+    vol = _volume()
+    g = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        n = vol.allocate(pack_coords(torch.randint(-20, 20, (300, 3), generator=g)))
+        assert n > 0
+        keys, rows = torch.sort(vol.keys)
+        assert torch.equal(vol._sorted_keys, keys) and torch.equal(vol._sorted_rows, rows)
+    with native.use(False):  # the torch code sorts: the same index
+        vol.allocate(pack_coords(torch.randint(-25, 25, (300, 3), generator=g)))
+    keys, rows = torch.sort(vol.keys)
+    assert torch.equal(vol._sorted_keys, keys) and torch.equal(vol._sorted_rows, rows)
+    assert native.merge_sorted(keys, rows, keys[:0], 0) is not None
