@@ -186,7 +186,8 @@ class SceneField(nn.Module):
             vol.push_mark(v.band_init_window)
         base, _, finite = point_voxels(p_w, v.voxel_size)
         finite &= torch.isfinite(n_w).all(-1)
-        p_w, n_w, base = p_w[finite], n_w[finite], base[finite]
+        if not bool(finite.all()):  # frame_points keeps valid pixels: all finite as a rule
+            p_w, n_w, base = p_w[finite], n_w[finite], base[finite]
         if p_w.shape[0] == 0:
             return IntegrateStats(0, 0, 0, None)
         # The frame's voxels and their corners, and which corners have no band yet (missing, or
@@ -194,23 +195,28 @@ class SceneField(nn.Module):
         # same as dilating all of them.
         vox, vinv = torch.unique(pack_coords(base), return_inverse=True)
         ijk = unpack_keys(vox)
-        corners = pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
-        rows, found = vol.lookup(corners)
+        uniq = native.voxel_corners(vox)  # the voxels' corners, sorted and unique
+        if uniq is None:
+            uniq = torch.unique(pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev)))
+        rows, found = vol.lookup(uniq)
         fresh = ~found | ~vol.banded[rows] if vol.num_corners else ~found
-        n_new, n_enc = 0, int(torch.unique(corners).numel())
+        n_new, n_enc = 0, int(uniq.numel())
         if e.init != "normal":
             if not v.fusion:
                 # insert-only: the codes of allocated corners are discarded, so only the points
                 # of voxels with a missing corner are encoded (every point pooled into a missing
                 # corner lies in such a voxel, so the new corners' codes are unchanged)
-                sel = (~found).any(dim=1)[vinv]
+                corners = pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
+                missing = ~found[torch.searchsorted(uniq, corners)]
+                sel = missing.any(dim=1)[vinv]
                 p_w, n_w = p_w[sel], n_w[sel]
             keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,
                                                 e.full_weight_points)
             n_new = vol.fuse(keys, codes, weights, fusion=v.fusion, mode=v.fusion_mode)
         std = e.init_std if e.init == "normal" else 0.0
-        n_new += vol.allocate_band(corners[fresh], v.band_voxels, std, generator)
-        vol.banded[vol.lookup(corners[fresh])[0]] = True
+        band = uniq[fresh]
+        n_new += vol.allocate_band(band, v.band_voxels, std, generator)
+        vol.banded[vol.lookup(band)[0]] = True
         if v.band_init == "projective" and e.init != "normal":
             self._settle_band(depth.to(dev), K, T, keys, codes, cfg)
         # the planes cover the band of every corner the frame reached (a cube of band_voxels

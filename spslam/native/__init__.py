@@ -41,7 +41,7 @@ from ..threads import GrowingPool
 
 __all__ = ["available", "usable", "set_enabled", "use", "voxel_find", "trilerp", "triplane",
            "render_loss", "render_grads", "FieldGrads", "RenderTables", "pack_mlp", "unpack_mlp",
-           "dilate_missing", "merge_sorted"]
+           "dilate_missing", "merge_sorted", "voxel_corners"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _INCLUDES = (Path(__file__).with_name("render.inc"),)
@@ -131,7 +131,8 @@ def _declare(lib):
             fn = getattr(lib, f"{name}_{s}")
             fn.argtypes, fn.restype = args, None
     # key sets (no scalar type): in, n, radius, shift bits, out; in, n, sorted, m, out
-    for name, args in (("keys_dilate_axis", [P, N, N, N, P]), ("keys_missing", [P, N, P, N, P])):
+    for name, args in (("keys_dilate_axis", [P, N, N, N, N, P]),
+                       ("keys_missing", [P, N, P, N, P])):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, N
     lib.keys_merge.argtypes, lib.keys_merge.restype = [P, P, N, P, P, N, P, P], None
@@ -209,6 +210,35 @@ def voxel_find(points: Tensor, voxel_size: float, blocks: Tensor, block_rows: Te
 
 
 # ----------------------------------------------------------------------------- key sets
+def _dilate(keys: Tensor, lo: int, hi: int) -> Tensor | None:
+    """The sorted unique keys ``key + (a, b, c)`` for every offset with each of a, b, c in
+    ``[lo, hi]``, of ``keys`` (sorted, unique, CPU int64): one merge per axis. None where the
+    kernels are off or not compiled, or a shift leaves the packed key range."""
+    if not _state["enabled"] or not 1 <= hi - lo + 1 <= 64 or keys.device.type != "cpu" \
+            or keys.dtype != torch.int64:
+        return None
+    lib = _load()
+    if lib is None:
+        return None
+    cur = keys.contiguous()
+    for bits in (0, 21, 42):  # k, j, i (spslam.keys: k in the lowest 21 bits)
+        if (lo, hi) == (0, 0) or cur.numel() == 0:
+            break
+        out = torch.empty(cur.numel() * (hi - lo + 1), dtype=torch.int64)
+        n = lib.keys_dilate_axis(_ptr(cur), cur.numel(), lo, hi, bits, _ptr(out))
+        if n < 0:
+            return None
+        cur = out[:n]
+    return cur
+
+
+def voxel_corners(voxels: Tensor) -> Tensor | None:
+    """The sorted unique keys of the 8 corners of the voxels ``voxels`` (sorted unique keys of
+    their lowest corners): ``unique(pack_coords(ijk + CORNER_OFFSETS))`` without a sort. None
+    where the kernels do not apply."""
+    return _dilate(voxels, 0, 1)
+
+
 def dilate_missing(keys: Tensor, radius: int, existing: Tensor) -> Tensor | None:
     """The sorted keys of all corners within ``radius`` (per axis, a cube) of ``keys`` (sorted,
     unique, int64) that are not in ``existing`` (sorted int64): what
@@ -216,22 +246,12 @@ def dilate_missing(keys: Tensor, radius: int, existing: Tensor) -> Tensor | None
     sorted merge per axis instead of three sorts of all the shifted copies. None where the
     kernels do not apply (off, not compiled, not CPU int64 tensors) or a corner lies within
     ``radius`` of the key range's edge: the caller's torch code then runs (and raises there)."""
-    if not _state["enabled"] or radius < 0 or 2 * radius + 1 > 64:
+    if radius < 0:
         return None
-    if any(t.device.type != "cpu" or t.dtype != torch.int64 for t in (keys, existing)):
+    cur = _dilate(keys, -radius, radius)
+    if cur is None or existing.device.type != "cpu" or existing.dtype != torch.int64:
         return None
     lib = _load()
-    if lib is None:
-        return None
-    cur = keys.contiguous()
-    for bits in (0, 21, 42):  # k, j, i (spslam.keys: k in the lowest 21 bits)
-        if radius == 0 or cur.numel() == 0:
-            break
-        out = torch.empty(cur.numel() * (2 * radius + 1), dtype=torch.int64)
-        n = lib.keys_dilate_axis(_ptr(cur), cur.numel(), radius, bits, _ptr(out))
-        if n < 0:
-            return None
-        cur = out[:n]
     existing = existing.contiguous()
     out = torch.empty(cur.numel(), dtype=torch.int64)
     n = lib.keys_missing(_ptr(cur), cur.numel(), _ptr(existing), existing.numel(), _ptr(out))

@@ -327,20 +327,20 @@ DEFINE_KERNELS(double, d)
  * d * step (step 1 for k, 2^21 for j, 2^42 for i), a merge of sorted lists, with no hashing or
  * sorting. The result is the same sorted unique set as the torch code's unique of all shifts. */
 
-/* The union of in[0..n) + d * step for d in [-r, r], sorted and unique, into out (room for
- * n * (2r + 1)); returns its length, or -1 when a shift would leave an axis's 21-bit field
+/* The union of in[0..n) + d * step for d in [lo, hi], sorted and unique, into out (room for
+ * n * (hi - lo + 1)); returns its length, or -1 when a shift would leave an axis's 21-bit field
  * (field = (key >> shift_bits) & 0x1FFFFF must stay in [0, 2^21)). in is sorted and unique. */
-int64_t keys_dilate_axis(const int64_t *in, int64_t n, int64_t r, int64_t shift_bits,
-                         int64_t *out) {
+int64_t keys_dilate_axis(const int64_t *in, int64_t n, int64_t lo, int64_t hi,
+                         int64_t shift_bits, int64_t *out) {
     const int64_t step = (int64_t)1 << shift_bits, mask = ((int64_t)1 << BITS) - 1;
+    const int64_t m = hi - lo + 1;
+    if (m < 1 || m > 64) return -1;
     if (n == 0) return 0;
     for (int64_t q = 0; q < n; q++) {
         int64_t f = (in[q] >> shift_bits) & mask;
-        if (f - r < 0 || f + r > mask) return -1;
+        if (f + lo < 0 || f + hi > mask) return -1;
     }
     int64_t pos[64];
-    const int64_t m = 2 * r + 1;
-    if (m > 64) return -1;
     for (int64_t d = 0; d < m; d++) pos[d] = 0;
     int64_t count = 0, last = 0;
     for (;;) {
@@ -348,14 +348,14 @@ int64_t keys_dilate_axis(const int64_t *in, int64_t n, int64_t r, int64_t shift_
         int any = 0;
         for (int64_t d = 0; d < m; d++) {
             if (pos[d] < n) {
-                int64_t v = in[pos[d]] + (d - r) * step;
+                int64_t v = in[pos[d]] + (d + lo) * step;
                 if (!any || v < best) best = v;
                 any = 1;
             }
         }
         if (!any) break;
         for (int64_t d = 0; d < m; d++)
-            if (pos[d] < n && in[pos[d]] + (d - r) * step == best) pos[d]++;
+            if (pos[d] < n && in[pos[d]] + (d + lo) * step == best) pos[d]++;
         if (count == 0 || best != last) out[count++] = best;
         last = best;
     }

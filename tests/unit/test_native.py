@@ -288,3 +288,12 @@ def test_appending_merges_the_lookup_index_as_a_full_sort_would_build_it():
     keys, rows = torch.sort(vol.keys)
     assert torch.equal(vol._sorted_keys, keys) and torch.equal(vol._sorted_rows, rows)
     assert native.merge_sorted(keys, rows, keys[:0], 0) is not None
+
+
+def test_voxel_corners_equal_the_unique_corner_keys():
+    from spslam.volume import CORNER_OFFSETS, unpack_keys
+    g = torch.Generator().manual_seed(9)
+    vox = torch.unique(pack_coords(torch.randint(-15, 15, (500, 3), generator=g)))
+    want = torch.unique(pack_coords(unpack_keys(vox)[:, None, :] + CORNER_OFFSETS))
+    assert torch.equal(native.voxel_corners(vox), want)
+    assert native.voxel_corners(vox[:0]).numel() == 0
