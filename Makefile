@@ -4,7 +4,7 @@ BIN := $(VENV)/bin
 APT_PKGS := libgl1 libgomp1 libusb-1.0-0
 
 .PHONY: install sysdeps test lint demo bench bench-quick bench-ingest bench-slam bench-pipeline \
-	bench-priors bench-ba-floor bench-frame1 bench-peers bench-gpu gpu-wheels pretrain-encoder clean
+	bench-priors bench-ba-floor bench-lockstep bench-frame1 bench-peers bench-gpu gpu-wheels pretrain-encoder clean
 
 install: sysdeps $(BIN)/spslam-pipeline
 
@@ -62,6 +62,12 @@ bench-priors:
 
 bench-ba-floor:
 	$(BIN)/python bench/bench_ba_floor.py --case clean --seeds 0,1,2
+
+# mapping through the fused kernel and through the torch code, compared at every iteration of
+# a whole slam loop (the kernel's gradients take the steps; --set render.fused_mapping=false
+# for the torch code's)
+bench-lockstep:
+	$(BIN)/python bench/bench_lockstep.py --case clean --seeds 0
 
 # frame 1 against its true pose relative to frame 0, as tracked and in the final trajectory,
 # with the base recipe on the tuning split's generated scenes (60 frames at 320x240)
