@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import bench_main, ingested
+from benchlib import bench_main, ingested, markdown_table
 
 from pipeline.io.loaders import setup_torch
 from pipeline.io.mcap_io import ScanReader
@@ -97,18 +97,13 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
 def _table(rows: list[dict]) -> str:
     cols = ["case", "seed", "overrides", "frames", "ate_rmse_cm", "ate_rmse_cm_std",
             "ate_max_cm", "ate_sim3_cm", "sim3_scale", "curve_cm", "wall_s"]
-    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        cells = []
-        for c in cols:
-            v = r.get(c, r.get("skipped", ""))
-            if c == "curve_cm" and isinstance(v, dict):
-                v = " / ".join(f"{k}: {x}" for k, x in v.items())
-            elif c == "overrides" and isinstance(v, list):
-                v = " ".join(v)
-            cells.append(str(v))
-        out.append("| " + " | ".join(cells) + " |")
-    return "\n".join(out) + "\n"
+
+    def cell(c: str, v):
+        if c == "curve_cm" and isinstance(v, dict):
+            return " / ".join(f"{k}: {x}" for k, x in v.items())
+        return v
+
+    return markdown_table(rows, cols, cell)
 
 
 def main() -> int:

@@ -29,7 +29,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import bench_main, ingested
+from benchlib import bench_main, ingested, markdown_table
 
 from pipeline.io.loaders import setup_torch
 from pipeline.io.mcap_io import ScanReader
@@ -176,18 +176,8 @@ def _table(rows: list[dict]) -> str:
     cols = ["case", "seed", "overrides", "frames", "steps_with", "iterations", "compared",
             "ate_rmse_cm", "max_rel_loss", "max_rel_pose_row", "zero_in_one_path",
             "zero_in_one_path_max", "max_rel_grad", "wall_s"]
-    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        cells = []
-        for c in cols:
-            v = r.get(c, r.get("skipped", ""))
-            if isinstance(v, dict):
-                v = ", ".join(f"{k} {x:.1e}" for k, x in v.items())
-            elif isinstance(v, list):
-                v = " ".join(v)
-            cells.append(str(v))
-        out.append("| " + " | ".join(cells) + " |")
-    return "\n".join(out) + "\n"
+    return markdown_table(rows, cols, lambda c, v: ", ".join(f"{k} {x:.1e}" for k, x in v.items())
+                          if isinstance(v, dict) else v)
 
 
 def main() -> int:

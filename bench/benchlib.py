@@ -108,6 +108,21 @@ def ingested(name: str, case: dict, sets: list[str], cache: Path, work: Path):
     return ws, cfg
 
 
+def markdown_table(rows: list[dict], cols: list[str],
+                   cell: Callable[[str, object], object] = lambda c, v: v) -> str:
+    """A Markdown table of ``rows`` in the columns ``cols``: a row without a column shows its
+    ``skipped`` reason there; ``cell(column, value)`` formats a value first (lists are then
+    joined by spaces)."""
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = cell(c, r.get(c, r.get("skipped", "")))
+            cells.append(" ".join(map(str, v)) if isinstance(v, list) else str(v))
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def profile_table(rows: list[dict]) -> str:
     """Where the slam stage's time went: ms per frame by section, and ms per frame per hundred
     frames (flat cost over a long scan)."""
