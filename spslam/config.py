@@ -159,7 +159,8 @@ class RenderConfig(Checked):
     """Mapping and refinement too (:func:`spslam.native.render_grads`: the field's and poses'
     gradients, equal to the torch code's to float rounding; about 1.15 times faster per
     iteration), where it applies as for ``fused``. Off by default: on the clean generated scene
-    the slam pass with it was less accurate in six seeds of six (README, "Speed on the CPU")."""
+    the slam pass with it was less accurate in ten seeds of twelve, by 0.05 cm on average,
+    though every iteration agrees with the torch code to float rounding (README, Status)."""
 
 
 @dataclass(frozen=True)
