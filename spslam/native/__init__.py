@@ -130,7 +130,7 @@ def _declare(lib):
         for s in ("f", "d"):
             fn = getattr(lib, f"{name}_{s}")
             fn.argtypes, fn.restype = args, None
-    # key sets (no scalar type): in, n, radius, shift bits, out; in, n, sorted, m, out
+    # key sets (no scalar type): in, n, lo, hi, shift bits, out; in, n, sorted, m, out
     for name, args in (("keys_dilate_axis", [P, N, N, N, N, P]),
                        ("keys_missing", [P, N, P, N, P])):
         fn = getattr(lib, name)
