@@ -160,7 +160,9 @@ class RenderConfig(Checked):
     gradients, equal to the torch code's to float rounding; about 1.15 times faster per
     iteration), where it applies as for ``fused``. Off by default: on the clean generated scene
     the slam pass with it was less accurate in ten seeds of twelve, by 0.05 cm on average,
-    though every iteration agrees with the torch code to float rounding (README, Status)."""
+    though every iteration agrees with the torch code to float rounding, and one ray group
+    instead of two (rounding only) moved the same seeds as much the other way: to be decided
+    on other scenes (README, Status)."""
 
 
 @dataclass(frozen=True)
