@@ -34,10 +34,8 @@ from benchlib import bench_main, ingested, markdown_table
 from pipeline.io.loaders import setup_torch
 from pipeline.io.mcap_io import ScanReader
 from spslam import mapping
-from spslam.geometry import pixel_rays
-from spslam.losses import total_loss
 from spslam.raygroups import grouped_backward
-from spslam.render import ray_samples, render_rays
+from spslam.render import ray_samples
 from spslam.slam import SpSlam
 from spslam.traj_metrics import ate
 
@@ -56,19 +54,12 @@ class Lockstep:
         if fidx.numel() == 0:
             return None
         z = ray_samples(depth, joint.cfg, gen)
-
-        def loss_fn(lo: int, hi: int):
-            ray_poses = joint._ray_poses(fidx[lo:hi])
-            origins, dirs = pixel_rays(uv[lo:hi].to(ray_poses.dtype), joint.K, ray_poses)
-            out = render_rays(joint.field, origins, dirs, depth[lo:hi], joint.cfg, z=z[lo:hi])
-            return total_loss(out, rgb[lo:hi], depth[lo:hi], joint.cfg.loss,
-                              joint.cfg.volume.truncation)[0]
-
         named = [(g["name"], p) for g in joint.optimizer.param_groups for p in g["params"]
                  if p.requires_grad]
         params = [p for _, p in named]
         joint.optimizer.zero_grad(set_to_none=True)
-        loss_t = grouped_backward(fidx.numel(), joint.cfg.slam.ray_groups, loss_fn, params)
+        loss_t = grouped_backward(fidx.numel(), joint.cfg.slam.ray_groups,
+                                  joint.ray_loss(fidx, uv, rgb, depth, z), params)
         g_t = [p.grad.clone() for p in params]
         tables = joint.field.render_tables()
         use, loss = g_t, loss_t

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor
@@ -96,6 +97,24 @@ class JointOptimisation:
                 return None
             z = ray_samples(depth, self.cfg, gen)
 
+        self.optimizer.zero_grad(set_to_none=True)
+        params = [p for g in self.optimizer.param_groups for p in g["params"] if p.requires_grad]
+        tables = self.field.render_tables() if self.cfg.render.fused_mapping else None
+        if tables is not None:
+            loss = self._fused_backward(tables, fidx, uv, rgb, depth, z, params, timers)
+        else:
+            loss = grouped_backward(fidx.numel(), self.cfg.slam.ray_groups,
+                                    self.ray_loss(fidx, uv, rgb, depth, z), params, timers, "map")
+        with timers.section("map_optimiser"):
+            self.optimizer.step()
+        return loss
+
+    def ray_loss(self, fidx: Tensor, uv: Tensor, rgb: Tensor, depth: Tensor, z: Tensor
+                 ) -> Callable[[int, int], Tensor]:
+        """The torch code's loss of rays ``lo:hi`` of a draw (frame ids, pixels, colours, depths
+        and sample depths), as a function of ``(lo, hi)`` (:func:`spslam.raygroups.grouped_backward`
+        takes it)."""
+
         def loss_fn(lo: int, hi: int) -> Tensor:
             ray_poses = self._ray_poses(fidx[lo:hi])
             origins, dirs = pixel_rays(uv[lo:hi].to(ray_poses.dtype), self.K, ray_poses)
@@ -103,17 +122,7 @@ class JointOptimisation:
             return total_loss(out, rgb[lo:hi], depth[lo:hi], self.cfg.loss,
                               self.cfg.volume.truncation)[0]
 
-        self.optimizer.zero_grad(set_to_none=True)
-        params = [p for g in self.optimizer.param_groups for p in g["params"] if p.requires_grad]
-        tables = self.field.render_tables() if self.cfg.render.fused_mapping else None
-        if tables is not None:
-            loss = self._fused_backward(tables, fidx, uv, rgb, depth, z, params, timers)
-        else:
-            loss = grouped_backward(fidx.numel(), self.cfg.slam.ray_groups, loss_fn, params,
-                                    timers, "map")
-        with timers.section("map_optimiser"):
-            self.optimizer.step()
-        return loss
+        return loss_fn
 
     def _fused_backward(self, tables: native.RenderTables, fidx: Tensor, uv: Tensor,
                         rgb: Tensor, depth: Tensor, z: Tensor, params: list[Tensor],
