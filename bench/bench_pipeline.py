@@ -33,7 +33,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import bench_main, profile_table, source
+from benchlib import bench_main, profile_table, source, verdict_fields
 
 from pipeline.io.trajectory import read_tum
 from pipeline.recipes import load_recipe
@@ -49,7 +49,8 @@ COLUMNS = [("case", "case"), ("scene", "scene"), ("seed", "seed"), ("frames", "f
            ("comp cm", "completion_cm"), ("fps", "average_fps"), ("steady fps", "steady_fps"),
            ("track fps", "tracking_fps"),
            ("track ms/it", "track_ms_per_iter"), ("map ms/it", "map_ms_per_iter"),
-           ("peak RSS MB", "peak_rss_mb"), ("model MB", "model_mb"), ("total s", "total_s")]
+           ("peak RSS MB", "peak_rss_mb"), ("model MB", "model_mb"), ("total s", "total_s"),
+           ("verdict", "verdict"), ("flagged", "flagged")]
 
 
 def _recon(rec: dict | None) -> dict:
@@ -104,7 +105,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
                                       "map_ms_per_iter", "peak_rss_mb", "peak_gpu_mb",
                                       "model_mb", "device")},
            "stage_wall_s": {k: v["wall_s"] for k, v in run.get("stages", {}).items()},
-           **_slam_profile(ws),
+           **_slam_profile(ws), **verdict_fields(m.get("health")),
            "not_built": list(chain.not_built), "total_s": round(total, 1)}
     return row
 

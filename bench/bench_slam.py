@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from benchlib import bench_main, ingested, profile_table
+from benchlib import bench_main, ingested, profile_table, verdict_fields
 
 from pipeline.io.mcap_io import ScanReader
 from pipeline.io.trajectory import read_tum
@@ -62,6 +62,7 @@ def run_case(name: str, case: dict, sets: list[str], cache: Path, work: Path) ->
         "steady_fps": s.get("steady_fps"), "frame_ms_per_hundred": s.get("frame_ms_per_hundred"),
         "profile_ms_per_frame": s.get("profile_ms_per_frame"),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        **verdict_fields(s.get("health")),
     }
 
 
@@ -69,7 +70,7 @@ def _table(rows: list[dict]) -> str:
     cols = ["case", "seed", "frames", "ate_rmse_cm", "ate_rmse_cm_std", "ate_sim3_cm",
             "sim3_scale", "fps", "steady_fps",
             "track_ms_per_iter", "map_ms_per_iter", "voxels", "model_mb", "model_volume_mb",
-            "model_triplane_mb", "peak_rss_mb"]
+            "model_triplane_mb", "peak_rss_mb", "verdict", "flagged"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join(str(r.get(c, r.get("skipped", ""))) for c in cols) + " |")

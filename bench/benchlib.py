@@ -123,6 +123,17 @@ def markdown_table(rows: list[dict], cols: list[str],
     return "\n".join(out) + "\n"
 
 
+def verdict_fields(health: dict | None) -> dict:
+    """A run's scan verdict (the slam stage's ``health`` summary) as result fields: ``verdict``
+    and ``flagged``, the flagged frames per reason ("loss_spike 12"), beside the run's ATE so
+    the benchmark shows whether the verdict without ground truth matches the one with it."""
+    if not health:
+        return {}
+    counts = health.get("counts") or {}
+    return {"verdict": health.get("verdict"),
+            "flagged": ", ".join(f"{r} {c}" for r, c in counts.items()) or "none"}
+
+
 def profile_table(rows: list[dict]) -> str:
     """Where the slam stage's time went: ms per frame by section, and ms per frame per hundred
     frames (flat cost over a long scan)."""

@@ -18,6 +18,7 @@ from benchlib import (
     scene_dir,
     split_note,
     summarise,
+    verdict_fields,
 )
 
 
@@ -36,6 +37,17 @@ def test_summarise_means_and_sample_std_over_seeds():
 def test_summarise_leaves_out_skipped_runs():
     runs = [{"case": "x", "skipped": "source not present"}]
     assert summarise("x", runs)["skipped"] == "no run"
+
+
+def test_verdict_fields_name_the_verdict_and_the_flags_per_reason():
+    health = {"verdict": "failed", "reason": "12 of 300 frames flagged (loss_spike 12)",
+              "flagged_frames": list(range(14, 26)), "counts": {"loss_spike": 12, "off_map": 2}}
+    assert verdict_fields(health) == {"verdict": "failed", "flagged": "loss_spike 12, off_map 2"}
+    assert verdict_fields({"verdict": "ok", "reason": "no frame of 30 flagged",
+                           "flagged_frames": [], "counts": {}}) == {"verdict": "ok",
+                                                                    "flagged": "none"}
+    assert verdict_fields(None) == {}  # a run without a verdict adds no columns
+    assert "verdict" not in summarise("x", [{"case": "x", "verdict": "ok"}])  # not averaged
 
 
 def test_seed_list():
