@@ -45,7 +45,7 @@ class GroundTruthEntry(SpSlam):
         super().__init__(*args, **kwargs)
         self.first_inv: np.ndarray | None = None
 
-    def _track(self, k, rgb, depth, gt_pose):
+    def _track(self, k, rgb, depth, gt_pose, scatter=None):
         T = gt_pose.double().cpu().numpy()
         if self.first_inv is None:
             self.first_inv = np.linalg.inv(T)

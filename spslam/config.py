@@ -218,6 +218,19 @@ class TrackingConfig(Checked):
     map cannot pull a frame further than this from what the images say. 0 (default): off."""
     odometry_trust_deg: NonNeg = 0.15
     """The angle of ``odometry_trust_m``'s region."""
+    weak_geometry: NonNeg = 0.01
+    """Damp each translation step along a direction the frame's surfaces barely face: by
+    ``min(1, lambda / weak_geometry)``, lambda that direction's share of the normals' scatter
+    (:mod:`spslam.constraint`; two walls leave the line where they meet near 0). Depth cannot
+    fix the camera along such a direction, so the start (odometry's, see
+    ``weak_geometry_odometry``) keeps it, less what the colour term moves. 0: off (the paper).
+    Frames of no scene of the ``tune`` split nor of wide 10 fall under 0.01 (their tracking is
+    unchanged); on the sweep and loop scenes wide 11 and 12 it keeps tracking from sliding
+    along the walls: README, "Defaults, measured"."""
+    weak_geometry_odometry: bool = True
+    """With ``weak_geometry``: a frame whose weakest direction is under the threshold starts
+    from RGB-D odometry (its colour term sees motion along that direction; the
+    constant-velocity start only continues the last frames' motion)."""
     observed_only: bool = False
     """Track with the pixels whose depth point, at the start pose, lies in a voxel whose 8
     corners earlier frames settled (encoded, or a projective band init: ``volume.band_init``;
@@ -291,6 +304,10 @@ class MappingConfig(Checked):
     """Adam learning rates of a mapping step (the poses: the selected frames')."""
     optimise_poses: bool = True
     """Optimise the selected frames' poses with the map (the paper). False keeps tracked poses."""
+    weak_geometry: NonNeg = 0.01
+    """Damp each selected frame's translation steps along the directions its surfaces barely
+    face, as ``tracking.weak_geometry`` does in tracking (same threshold meaning): mapping's
+    joint pose updates slid those frames along the walls too. 0: off (the paper)."""
     strategy: Literal["pixeldb", "keyframe"] = "pixeldb"
     """'pixeldb' (the paper's) or 'keyframe' (the KF-strategy ablation)."""
     keyframe_every: PosInt = 4
@@ -343,10 +360,14 @@ class HealthConfig(Checked):
     pose, lie in allocated voxels of the map so far."""
     hit_stride: PosInt = 8
     """The ``off_map`` measure uses every this-many-th pixel per axis."""
+    min_geometry: Fraction = 0.01
+    """Flag ``weak_geometry``: the smallest eigenvalue of the frame's normals' scatter (0 .. 1/3,
+    :mod:`spslam.constraint`) is under this: a direction of translation no surface faces."""
     suspect_frames: NonNegInt = 1
     """Verdict ``suspect`` when at least this many frames are flagged."""
     failed_fraction: Fraction = 0.25
-    """Verdict ``failed`` when at least this fraction of the frames are flagged..."""
+    """Verdict ``failed`` when at least this fraction of the frames are flagged (for a reason
+    other than ``weak_geometry``)..."""
     failed_run: PosInt = 10
     """... or this many consecutive frames."""
 

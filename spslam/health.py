@@ -12,11 +12,16 @@ Every tracked frame gets four measures (:class:`FrameHealth`), each compared wit
   from the constant-velocity prediction it started from (not measured without one: frame 1,
   whose start is frame 0's pose, or with ``tracking.const_velocity`` off);
 - ``off_map``: under ``min_map_hit`` of its depth pixels (every ``hit_stride``-th per axis),
-  placed with the tracked pose, land in allocated voxels of the map built so far.
+  placed with the tracked pose, land in allocated voxels of the map built so far;
+- ``weak_geometry``: the frame's surfaces leave a direction of translation almost unconstrained
+  (the smallest eigenvalue of its normals' scatter, :mod:`spslam.constraint`, under
+  ``min_geometry``: two walls, a floor and a wall), so depth cannot say where the camera moved
+  along it. Not a failure itself, a stretch where tracking leans on colour and the prediction.
 
 The verdict (:func:`scan_verdict`) is ``failed`` when at least ``failed_fraction`` of the frames
-or ``failed_run`` consecutive frames are flagged, ``suspect`` when at least ``suspect_frames``
-are, else ``ok``; it names the reasons and the flagged frames.
+or ``failed_run`` consecutive frames are flagged for a failure (any reason but
+``weak_geometry``), ``suspect`` when at least ``suspect_frames`` are flagged for any reason,
+else ``ok``; it names the reasons and the flagged frames.
 """
 
 from __future__ import annotations
@@ -30,7 +35,9 @@ from torch import Tensor
 from spslam.config import HealthConfig
 from spslam.geometry import backproject, pose7_to_matrix
 
-REASONS = ("low_depth", "loss_spike", "pose_jump", "off_map")
+REASONS = ("low_depth", "loss_spike", "pose_jump", "off_map", "weak_geometry")
+WARNINGS = ("weak_geometry",)
+"""Reasons that make a scan suspect but never failed."""
 
 
 @dataclass
@@ -43,6 +50,7 @@ class FrameHealth:
     jump_m: float = math.nan
     jump_deg: float = math.nan
     map_hit: float = math.nan
+    geometry: float = math.nan
 
     def flags(self, hc: HealthConfig) -> list[str]:
         """The names (of :data:`REASONS`, in that order) of the thresholds this frame breaks; a
@@ -56,6 +64,8 @@ class FrameHealth:
             out.append("pose_jump")
         if self.map_hit < hc.min_map_hit:
             out.append("off_map")
+        if self.geometry < hc.min_geometry:
+            out.append("weak_geometry")
         return out
 
 
@@ -161,11 +171,12 @@ def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
         return ScanVerdict("ok", f"no frame of {n} flagged")
     what = ", ".join(f"{r} {c}" for r, c in counts.items())
     reason = f"{len(flagged)} of {n} frames flagged ({what})"
-    run, first = _longest_run(flagged)
+    failing = [k for k, f in enumerate(frame_flags) if set(f) - set(WARNINGS)]
+    run, first = _longest_run(failing)
     if run >= hc.failed_run:
         return ScanVerdict("failed", f"{reason}; {run} in a row from frame {first}", flagged,
                            counts)
-    if len(flagged) >= hc.failed_fraction * n:
+    if len(failing) >= hc.failed_fraction * n:
         return ScanVerdict("failed", f"{reason}: at least {hc.failed_fraction:.0%} of the scan",
                            flagged, counts)
     verdict = "suspect" if len(flagged) >= hc.suspect_frames else "ok"

@@ -56,11 +56,13 @@ class JointOptimisation:
         pixels: rays per iteration; lr: the learning rates (``mapping.lr``, ``refine.lr``).
         optimise_poses: False keeps the poses fixed and optimises the field only.
         anchor_first: keep frame 0's pose fixed.
+        damp: (F, 3, 3) filters of each frame's translation steps (``mapping.weak_geometry``,
+            :func:`spslam.constraint.step_filter`), or None.
     """
 
     def __init__(self, field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor,
                  cfg: Config, pixels: int, lr: LearningRates, optimise_poses: bool = True,
-                 anchor_first: bool = True):
+                 anchor_first: bool = True, damp: Tensor | None = None):
         self.field, self.pixeldb, self.K, self.cfg = field, pixeldb, K, cfg
         self.frame_ids = frame_ids.to(torch.int64).cpu()
         self.movable = (self.frame_ids != 0) | (not anchor_first)
@@ -69,6 +71,8 @@ class JointOptimisation:
             self.pose_param = poses[self.frame_ids[self.movable]].detach().clone()
             self.pose_param.requires_grad_(True)
         self.fixed = poses[self.frame_ids].detach()
+        self.damp = None if damp is None or self.pose_param is None else \
+            damp[self.movable.to(damp.device)].to(self.pose_param)
         groups = field.param_groups(lr)
         if self.pose_param is not None:
             groups.append({"name": "poses", "params": [self.pose_param], "lr": lr.pose})
@@ -106,8 +110,20 @@ class JointOptimisation:
             loss = grouped_backward(fidx.numel(), self.cfg.slam.ray_groups,
                                     self.ray_loss(fidx, uv, rgb, depth, z), params, timers, "map")
         with timers.section("map_optimiser"):
-            self.optimizer.step()
+            self._damped_step()
         return loss
+
+    def _damped_step(self) -> None:
+        """The optimiser's step; with ``damp``, each frame's translation moves by its filter
+        times the step the optimiser took."""
+        if self.damp is None or self.pose_param is None:
+            self.optimizer.step()
+            return
+        before = self.pose_param.detach()[:, :3].clone()
+        self.optimizer.step()
+        with torch.no_grad():
+            step = self.pose_param[:, :3] - before
+            self.pose_param[:, :3] = before + (self.damp @ step[:, :, None])[:, :, 0]
 
     def ray_loss(self, fidx: Tensor, uv: Tensor, rgb: Tensor, depth: Tensor, z: Tensor
                  ) -> Callable[[int, int], Tensor]:
@@ -185,7 +201,7 @@ class JointOptimisation:
 
 def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor, cfg: Config,
              gen: torch.Generator, iters: int | None = None, optimise_poses: bool = True,
-             timers: Timers = NULL_TIMERS) -> MapResult:
+             timers: Timers = NULL_TIMERS, damp: Tensor | None = None) -> MapResult:
     """Run ``iters`` (default ``cfg.mapping.iters``) joint iterations with a fresh optimiser and
     the mapping learning rates; updates ``poses`` in place.
 
@@ -195,10 +211,11 @@ def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tenso
         frame_ids: (F,) int64 selected frame ids, all present in ``pixeldb``.
         K: (3, 3) intrinsics; gen: CPU generator of pixel and sample draws.
         timers: where each iteration's forward, backward and optimiser times go.
+        damp: (F, 3, 3) filters of the frames' translation steps, or None.
     """
     iters = cfg.mapping.iters if iters is None else iters
     joint = JointOptimisation(field, poses, frame_ids, pixeldb, K, cfg, cfg.mapping.pixels,
-                              cfg.mapping.lr, optimise_poses)
+                              cfg.mapping.lr, optimise_poses, damp=damp)
     values = []
     for _ in range(iters):
         loss = joint.iteration(gen, timers)

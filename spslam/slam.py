@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from spslam.config import Config
+from spslam.constraint import normal_scatter, smallest_share, step_filter, step_filters
 from spslam.encoder import load_encoder, load_prior_decoder
 from spslam.field import SceneField
 from spslam.geometry import matrix_to_pose7, pose7_to_matrix
@@ -75,6 +76,7 @@ class FrameStats:
     jump_m: float = float("nan")
     jump_deg: float = float("nan")
     map_hit: float = float("nan")
+    geometry: float = float("nan")
     """The health measures (:class:`spslam.health.FrameHealth`)."""
     flags: str = ""
     """The health flags this frame raised, ';'-separated names (empty: none)."""
@@ -110,6 +112,8 @@ class SpSlam:
                                min_depth=cfg.volume.min_depth, max_depth=cfg.volume.max_depth)
         self.poses = torch.zeros(0, 7, device=self.device)
         self.covis_pts = torch.zeros(0, cfg.mapping.covis_samples, 3, device=self.device)
+        # every frame's normal scatter (camera frame; NaN without one): spslam.constraint
+        self.scatter = torch.zeros(0, 3, 3, dtype=torch.float64)
         self.covis_valid = torch.zeros(0, cfg.mapping.covis_samples, dtype=torch.bool,
                                        device=self.device)
         self.keyframes: list[int] = []
@@ -141,13 +145,16 @@ class SpSlam:
         dfrac = depth_fraction(depth, v.min_depth, v.max_depth)
         if dfrac < self.cfg.slam.min_depth_fraction:
             return self._skip_frame(k, rgb, depth, gt_pose, FrameHealth(dfrac))
+        with self.timers.section("health"):
+            scatter = normal_scatter(depth, self.K, v.min_depth, v.max_depth)
         t0 = time.perf_counter()
-        pose, loss, iters, start = self._track(k, rgb, depth, gt_pose)
+        pose, loss, iters, start = self._track(k, rgb, depth, gt_pose, scatter)
         track_ms = (time.perf_counter() - t0) * 1e3
         self._keep_reference(k, rgb, depth)
         with self.timers.section("health"):
-            health = self._health(depth, pose, loss, start, dfrac)
+            health = self._health(depth, pose, loss, start, dfrac, scatter)
         self.poses = torch.cat([self.poses, pose[None].to(self.poses)])
+        self._keep_scatter(scatter)
         if self.held_out(k):  # tracked only: an empty pixel-database entry, nothing fused
             self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
         else:
@@ -173,11 +180,12 @@ class SpSlam:
         return depth_fraction(depth, v.min_depth, v.max_depth) >= self.cfg.slam.min_depth_fraction
 
     def _health(self, depth: Tensor, pose: Tensor, loss: float, start: Tensor | None,
-                dfrac: float) -> FrameHealth:
+                dfrac: float, scatter: Tensor | None) -> FrameHealth:
         """The health measures of a tracked frame, before it enters the map."""
         hc, v = self.cfg.health, self.cfg.volume
         h = FrameHealth(dfrac, loss_ratio(loss, [s.track_loss for s in self.stats],
-                                          hc.loss_window, hc.loss_min_history))
+                                          hc.loss_window, hc.loss_min_history),
+                        geometry=smallest_share(scatter))
         if start is not None:
             h.jump_m, h.jump_deg = pose_jump(start, pose)
         h.map_hit = map_hit(self.field.volume, depth, self.K, pose, v.min_depth, v.max_depth,
@@ -203,6 +211,7 @@ class SpSlam:
         else:
             pose = self.poses[k - 1] if k else torch.tensor(IDENTITY7, device=self.device)
         self.poses = torch.cat([self.poses, pose.detach()[None].to(self.poses)])
+        self._keep_scatter(None)
         self.pixeldb.add_frame(k, rgb, torch.zeros_like(depth), self.gen)
         self._add_covis_points(k)
         self.skipped.append(k)
@@ -217,7 +226,8 @@ class SpSlam:
         every = self.cfg.mapping.heldout_every
         return every > 0 and (k + 1) % every == 0
 
-    def _track(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None):
+    def _track(self, k: int, rgb: Tensor, depth: Tensor, gt_pose: Tensor | None,
+               scatter: Tensor | None = None):
         """(pose (7,), loss, iterations, the constant-velocity prediction tracking started from,
         or None without one: frame 0, frame 1, const_velocity off, tracking disabled)."""
         tc = self.cfg.tracking
@@ -234,18 +244,43 @@ class SpSlam:
             init, iters = constant_velocity(self.poses[k - 2], self.poses[k - 1]), tc.iters
             predicted = True
         start = init
+        weak = tc.weak_geometry_odometry and smallest_share(scatter) < tc.weak_geometry
         if tc.odometry == "always" or (tc.odometry == "first" and not predicted) \
-                or self._unseen(depth, init):
+                or self._unseen(depth, init) or weak:
             start = self._odometry_start(rgb, depth, init)
         frgb = rgb.float() / 255.0
+        damp = self._damp(scatter, start)
         res = track_frame(self.field, frgb, depth, self.K, start, self.cfg, self.gen,
-                          iters=iters, timers=self.timers)
+                          iters=iters, timers=self.timers, damp=damp)
         n_iters = len(res.losses)
         if start is not init and tc.odometry_trust_m > 0:
             res.pose = trust_region(start, res.pose, tc.odometry_trust_m, tc.odometry_trust_deg)
         if tc.recover_ratio > 0 and start is init:
-            res, n_iters = self._recover(k, rgb, depth, init, res, n_iters, slow)
+            res, n_iters = self._recover(k, rgb, depth, init, res, n_iters, slow, damp)
         return res.pose, res.loss, n_iters, init if predicted else None
+
+    def _keep_scatter(self, scatter: Tensor | None) -> None:
+        S = torch.full((3, 3), float("nan"), dtype=torch.float64) if scatter is None \
+            else scatter.detach().cpu().double()
+        self.scatter = torch.cat([self.scatter, S[None]])
+
+    def _map_damp(self, ids: Tensor) -> Tensor | None:
+        """``mapping.weak_geometry``'s (F, 3, 3) filters of the pose steps of frames ``ids``
+        (identity where a frame's surfaces constrain every direction), or None."""
+        tau = self.cfg.mapping.weak_geometry
+        if tau <= 0 or ids.numel() == 0:
+            return None
+        rows = ids.cpu()
+        R = pose7_to_matrix(self.poses[ids].detach().double().cpu())[:, :3, :3]
+        M = step_filters(self.scatter[rows], R, tau)
+        return None if M is None else M.to(self.poses.device, self.poses.dtype)
+
+    def _damp(self, scatter: Tensor | None, start: Tensor) -> Tensor | None:
+        """``tracking.weak_geometry``'s filter of the translation steps of a frame whose
+        normals' scatter is ``scatter`` (camera frame), starting at ``start``; or None."""
+        R = pose7_to_matrix(start.detach().double())[:3, :3]
+        M = step_filter(scatter, R, self.cfg.tracking.weak_geometry)
+        return None if M is None else M.to(start.device, start.dtype)
 
     def _unseen(self, depth: Tensor, pose: Tensor) -> bool:
         """``tracking.odometry_coverage``: whether less than that fraction of the frame, at
@@ -259,7 +294,7 @@ class SpSlam:
         return seen < tc.odometry_coverage  # NaN (empty map or no depth): False
 
     def _recover(self, k: int, rgb: Tensor, depth: Tensor, init: Tensor, res, n_iters: int,
-                 slow: int):
+                 slow: int, damp: Tensor | None = None):
         """``tracking.recover_ratio``: re-track frame k from the odometry start when its tracked
         loss spiked; the result of lower loss and the iterations spent in all."""
         tc, hc = self.cfg.tracking, self.cfg.health
@@ -271,7 +306,7 @@ class SpSlam:
         if alt is init:
             return res, n_iters
         again = track_frame(self.field, rgb.float() / 255.0, depth, self.K, alt, self.cfg, self.gen,
-                            iters=slow, timers=self.timers)
+                            iters=slow, timers=self.timers, damp=damp)
         self.recovered.append(k)
         if tc.odometry_trust_m > 0:
             again.pose = trust_region(alt, again.pose, tc.odometry_trust_m, tc.odometry_trust_deg)
@@ -279,7 +314,8 @@ class SpSlam:
 
     def _uses_odometry(self) -> bool:
         tc = self.cfg.tracking
-        return tc.odometry != "none" or tc.recover_ratio > 0 or tc.odometry_coverage > 0
+        return tc.odometry != "none" or tc.recover_ratio > 0 or tc.odometry_coverage > 0 \
+            or (tc.weak_geometry > 0 and tc.weak_geometry_odometry)
 
     def _keep_reference(self, k: int, rgb: Tensor, depth: Tensor) -> None:
         """Keep frame k's images as the next frame's odometry reference (when odometry is on),
@@ -342,7 +378,7 @@ class SpSlam:
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
                        iters=iters,
                        optimise_poses=self.cfg.tracking.enabled and mc.optimise_poses,
-                       timers=self.timers)
+                       timers=self.timers, damp=self._map_damp(ids))
         return len(res.losses), (res.losses[-1] if res.losses else float("nan"))
 
     # ---------------------------------------------------------------------------------- state
@@ -363,6 +399,7 @@ class SpSlam:
             "rng": self.gen.get_state(),
             "stats": [vars(s).copy() for s in self.stats],
             "timers": self.timers.state_dict(),
+            "scatter": self.scatter.clone(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -380,4 +417,7 @@ class SpSlam:
         self.gen.set_state(state["rng"])
         self.stats = [FrameStats(**s) for s in state["stats"]]
         self.timers.load_state_dict(state.get("timers", {}))
+        # saved before the scatter was kept: unknown (NaN) for every frame
+        self.scatter = state.get("scatter", torch.full((self.num_frames, 3, 3), float("nan"),
+                                                       dtype=torch.float64)).clone()
 

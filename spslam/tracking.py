@@ -141,6 +141,18 @@ def _fused_step(tables: native.RenderTables, uv: Tensor, trans: Tensor, quat: Te
     return loss.detach()
 
 
+def _step(opt: torch.optim.Optimizer, trans: Tensor, damp: Tensor | None) -> None:
+    """One optimiser step; with ``damp`` (3, 3) the translation moves by ``damp`` times the
+    step the optimiser took."""
+    if damp is None:
+        opt.step()
+        return
+    before = trans.detach().clone()
+    opt.step()
+    with torch.no_grad():
+        trans.copy_(before + damp @ (trans - before))
+
+
 @contextlib.contextmanager
 def frozen(module: torch.nn.Module):
     """Turn off ``requires_grad`` of the module's parameters inside the block (restored after),
@@ -157,7 +169,7 @@ def frozen(module: torch.nn.Module):
 
 def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg: Config,
                 gen: torch.Generator, iters: int | None = None,
-                timers: Timers = NULL_TIMERS) -> TrackResult:
+                timers: Timers = NULL_TIMERS, damp: Tensor | None = None) -> TrackResult:
     """Track one frame.
 
     Args:
@@ -166,6 +178,8 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
         K: (3, 3); init: (7,) starting pose; gen: CPU generator for pixel and sample draws.
         iters: iterations (default ``cfg.tracking.iters``).
         timers: where the forward, backward and optimiser times go.
+        damp: (3, 3) applied to every translation step (world frame; ``tracking.weak_geometry``,
+            :func:`spslam.constraint.step_filter`), or None.
     """
     tc = cfg.tracking
     iters = tc.iters if iters is None else iters
@@ -213,7 +227,7 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
             best_pose = torch.where(better, pose, best_pose)
             if not last:
                 with timers.section("track_optimiser"):
-                    opt.step()
+                    _step(opt, trans, damp)
     q = best_pose[3:] / best_pose[3:].norm()
     best_pose = torch.cat([best_pose[:3], torch.where(q[3] < 0, -q, q)])
     losses = [float(v) for v in torch.stack(values).cpu()]

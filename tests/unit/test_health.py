@@ -71,6 +71,26 @@ def test_frame_flags_name_each_broken_threshold():
     bad = FrameHealth(0.0, HC.loss_ratio * 1.1, HC.jump_m * 1.1, 0.0, HC.min_map_hit - 0.1)
     assert bad.flags(HC) == ["low_depth", "loss_spike", "pose_jump", "off_map"]
     assert FrameHealth(1.0, 1.0, 0.0, HC.jump_deg + 0.1, 1.0).flags(HC) == ["pose_jump"]
+    assert FrameHealth(1.0, 1.0, 0.0, 0.0, 1.0, HC.min_geometry / 2).flags(HC) == [
+        "weak_geometry"]
+    assert FrameHealth(1.0, 1.0, 0.0, 0.0, 1.0, HC.min_geometry * 2).flags(HC) == []
+
+
+def test_weak_geometry_makes_a_scan_suspect_never_failed():
+    hc = HealthConfig(suspect_frames=1, failed_fraction=0.5, failed_run=4)
+    flags = [["weak_geometry"] if 5 <= k < 17 else [] for k in range(20)]  # 12 in a row, 60 %
+    v = scan_verdict(flags, hc)
+    assert v.verdict == "suspect" and v.counts == {"weak_geometry": 12}
+    assert v.flagged_frames == list(range(5, 17))
+    # it does not join failure flags into a run either: 3 + 3 around weak frames is no run of 4
+    flags = [[] for _ in range(20)]
+    for k in (2, 3, 4, 6, 7, 8):
+        flags[k] = ["loss_spike"]
+    flags[5] = ["weak_geometry"]
+    assert scan_verdict(flags, hc).verdict == "suspect"
+    flags[5] = ["weak_geometry", "pose_jump"]  # a failure flag on the weak frame: a run of 7
+    v = scan_verdict(flags, hc)
+    assert v.verdict == "failed" and "7 in a row from frame 2" in v.reason
 
 
 def test_scan_verdict_rules():

@@ -112,7 +112,7 @@ def test_fusion_off_only_inserts(frames):
     assert not torch.equal(on.field.volume.weights, vol.weights)
 
 
-PAPER = ["tracking.odometry=none", "tracking.recover_ratio=0"]
+PAPER = ["tracking.odometry=none", "tracking.recover_ratio=0", "tracking.weak_geometry=0"]
 ODOMETRY = ["tracking.odometry=always", "tracking.recover_ratio=1.0"]
 
 
@@ -235,7 +235,7 @@ def test_odometry_coverage_starts_unseen_frames_from_odometry(frames):
     only frame 1 (tracking.odometry=first); with a trust region the tracked poses stay within it
     of odometry's."""
     seq, K = frames
-    base = ["tracking.odometry=first", "tracking.recover_ratio=0"]
+    base = ["tracking.odometry=first", "tracking.recover_ratio=0", "tracking.weak_geometry=0"]
     off = _run(seq, K, base)
     assert off.timers.calls["odometry"] == 1
     on = _run(seq, K, base + ["tracking.odometry_coverage=1.0"])
