@@ -5,7 +5,10 @@ For every frame ``k``:
 1. **Tracking.** Frame 0 is the identity. Later frames start from a constant-velocity prediction
    and are tracked against the frozen field (:mod:`spslam.tracking`); frame 1, which has no
    velocity yet, starts from frame 0's pose with ``tracking.iters_no_velocity`` iterations. With
-   ``tracking.enabled`` false the ground-truth pose is used instead (mapping-only runs).
+   ``tracking.enabled`` false the ground-truth pose is used instead (mapping-only runs). A
+   frame whose surfaces leave a direction of translation unconstrained (two walls;
+   :mod:`spslam.constraint`, ``tracking.weak_geometry``) starts from RGB-D odometry, and
+   tracking and mapping damp its translation steps along that direction.
 2. **Encoding and fusion.** The depth is back-projected with the tracked pose, encoded by the
    point encoder at voxel corners and fused into the global sparse volume.
 3. **Pixel database.** ``Mk`` random pixels of the frame are stored.
@@ -13,7 +16,8 @@ For every frame ``k``:
    iterations): select frames (:mod:`spslam.selection`) and optimise the scene and their poses
    (:mod:`spslam.mapping`).
 5. **Health.** Each frame's valid-depth fraction, tracking loss against the running median, pose
-   jump from the tracking start and fraction of its depth points on the map built so far are
+   jump from the tracking start, fraction of its depth points on the map built so far and the
+   weakest direction of its normals' scatter are
    recorded and flagged against ``health.*`` (:mod:`spslam.health`); :meth:`SpSlam.verdict`
    judges the scan. The running statistics come from the per-frame stats, part of the state.
 
