@@ -46,6 +46,8 @@ tracking:
   odometry_coverage: 0.0   # start from odometry where less of the frame is on the seen map (0: off)
   odometry_trust_m: 0.0    # keep tracked poses this close to an odometry start (0: off)
   odometry_trust_deg: 0.15
+  weak_geometry: 0.01      # damp steps along directions no surface faces (the paper: 0, off)
+  weak_geometry_odometry: true  # and start those frames from RGB-D odometry
 pixeldb:
   per_frame: 15000
 mapping:
@@ -57,6 +59,7 @@ mapping:
   n_covisible: 90
   n_random: 90
   covis_threshold: 0.10
+  weak_geometry: 0.01      # mapping damps those frames' pose steps too (the paper: 0, off)
   lr:
     embed: 0.004
     plane: 0.004
