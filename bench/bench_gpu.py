@@ -52,7 +52,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
-NO_ODOMETRY = ["tracking.odometry=none", "tracking.recover_ratio=0"]
+NO_ODOMETRY = ["tracking.odometry=none", "tracking.recover_ratio=0", "tracking.weak_geometry=0",
+               "mapping.weak_geometry=0"]
 """Overrides every run of this bench starts with (see main)."""
 TOLERANCE = {"ate_rmse_cm": 0.1, "f1": 0.5}
 """Largest |GPU - CPU| difference accepted on the same scene (ATE in cm, F1 in points)."""
@@ -241,8 +242,8 @@ def _arguments() -> argparse.Namespace:
     ap.add_argument("--no-sync-check", action="store_true", help="do not count CUDA syncs")
     args = ap.parse_args()
     # tracking's odometry start needs open3d, which the GPU machine lacks: both sides of the
-    # comparison track with the paper's start (the committed CPU reference, 2026-12-17, predates
-    # the odometry settings and equals these); a later --set still wins
+    # comparison track with the paper's start and steps (the committed CPU reference, 2026-12-17,
+    # predates the odometry and weak-geometry settings and equals these); a later --set wins
     args.sets = [*NO_ODOMETRY, *args.sets]
     return args
 

@@ -18,20 +18,28 @@ from torch import Tensor
 
 from spslam.geometry import depth_to_camera_points, normals_from_depth
 
-__all__ = ["normal_scatter", "smallest_share", "step_filter", "step_filters"]
+__all__ = ["COLUMNS", "normal_scatter", "smallest_share", "step_filter", "step_filters"]
+
+
+COLUMNS = 80
+"""The scatter's default grid: about this many strided columns (every 8th pixel at 640 wide)."""
 
 
 def normal_scatter(depth: Tensor, K: Tensor, min_depth: float, max_depth: float,
-                   radius_px: int = 2, stride: int = 8) -> Tensor | None:
+                   radius_px: int = 2, stride: int | None = None) -> Tensor | None:
     """``mean(n n^T)`` (3, 3) float64 of the camera-frame unit normals of every ``stride``-th
-    pixel per axis (finite differences over ``radius_px`` strided pixels; valid depth in
-    (min_depth, max_depth]); None when no pixel has a normal. The defaults' 16-pixel
-    differences keep Kinect-like depth noise out of the smallest eigenvalue: on a two-wall view
-    it stays under 0.005 with noise (0.014 with 8-pixel differences), 0.0002 without.
+    pixel per axis (default: ``W / COLUMNS``, at least 1; finite differences over ``radius_px``
+    strided pixels; valid depth in (min_depth, max_depth]); None when no pixel has a normal.
+    At 640x480 the defaults' 16-pixel differences keep Kinect-like depth noise out of the
+    smallest eigenvalue: on a two-wall view it stays under 0.005 with noise (0.014 with 8-pixel
+    differences), 0.0002 without; the grid scales with the image, so a small image is measured
+    over the same fraction of its width.
 
     Args:
         depth: (H, W) metres; K: (3, 3).
     """
+    if stride is None:
+        stride = max(1, round(depth.shape[1] / COLUMNS))
     pts, valid = depth_to_camera_points(depth.float(), K.to(depth.device).float(), min_depth,
                                         max_depth, stride=stride)
     nrm = normals_from_depth(pts, radius_px, valid)

@@ -29,8 +29,9 @@ def require_open3d():
         import open3d as o3d
     except ImportError:
         raise OdometryUnavailable(
-            "tracking.odometry / tracking.recover_ratio need open3d, which cannot be imported: "
-            "install it, or set tracking.odometry=none and tracking.recover_ratio=0") from None
+            "tracking.odometry / recover_ratio / weak_geometry_odometry need open3d, which "
+            "cannot be imported: install it, or set tracking.odometry=none, "
+            "tracking.recover_ratio=0 and tracking.weak_geometry_odometry=false") from None
     return o3d
 
 

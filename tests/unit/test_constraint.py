@@ -42,6 +42,11 @@ def test_one_plane_leaves_two_directions_two_walls_one_a_corner_none():
     floor = ([0.0, -1.0, -0.3], -0.9)  # the corner of two walls and a floor
     S3 = normal_scatter(planes_depth([left, right, floor]), K, 0.1, 10.0, radius_px=1, stride=2)
     assert smallest_share(S3) > 0.05
+    # the default grid scales with the image: an 80-pixel-wide frame is measured at stride 1,
+    # with enough normals for the same answers
+    corner = planes_depth([left, right, floor])
+    assert smallest_share(normal_scatter(corner, K, 0.1, 10.0)) > 0.05
+    assert smallest_share(normal_scatter(planes_depth([left, right]), K, 0.1, 10.0)) < 1e-3
     assert normal_scatter(torch.zeros(H, W), K, 0.1, 10.0) is None
     assert smallest_share(None) != smallest_share(None)  # NaN without depth
 
