@@ -243,6 +243,20 @@ def cull_mesh(vertices: np.ndarray, faces: np.ndarray, poses, K, width: int, hei
                          rule="centroid")
 
 
+QUADRIC_OPTIONS = {"targetperc": 0.0, "qualitythr": 0.3, "preserveboundary": False,
+                   "boundaryweight": 1.0, "preservenormal": True, "preservetopology": True,
+                   "optimalplacement": False, "planarquadric": False, "planarweight": 0.001,
+                   "qualityweight": False, "autoclean": True, "selected": False}
+"""Every option of pymeshlab's quadric edge collapse, spelled out: an option a call leaves out
+keeps the value the previous call in the process set (measured: after one call with
+``preserveboundary=True`` the next call without it preserved the boundary too). No optimal
+placement: a collapsed edge keeps one of its two vertices, so every vertex stays on the input
+surface. With it, the vertex at the quadric's minimum left the surface on noisy, open meshes
+(a 300-frame 640x480 scene's culled mesh, 117k faces, to 10k: 3 vertices over 2 cm off, the
+farthest 4.3 cm; to 3k: 139, the farthest 13.9 cm: spikes in a viewer), for a closer fit on
+average (mean distance of the input to the 10k mesh 0.098 cm with it, 0.123 cm without)."""
+
+
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
                min_component_faces: int = 50, min_component_diameter: float | None = None,
                decimate_to: int | None = None
@@ -251,7 +265,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
     components with fewer than ``min_component_faces`` faces, components whose bounding-box
     diagonal is below ``min_component_diameter`` metres, non-manifold edges (their faces are
     removed), unreferenced vertices, then (optional) quadric edge-collapse decimation to
-    ``decimate_to`` faces. 0 or None disables a step.
+    ``decimate_to`` faces (:data:`QUADRIC_OPTIONS`: every vertex stays on the input surface).
+    0 or None disables a step.
 
     Args:
         vertices: (V, 3) float; faces: (F, 3) int; colours: (V, 3) uint8 RGB.
@@ -290,8 +305,8 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray,
                   {"method": "Remove Faces"}, True))
     steps.append(("unreferenced", "meshing_remove_unreferenced_vertices", {}, True))
     steps.append(("decimation", "meshing_decimation_quadric_edge_collapse",
-                  {"targetfacenum": int(decimate_to or 0), "preservenormal": True,
-                   "preservetopology": True}, bool(decimate_to) and len(f) > int(decimate_to or 0)))
+                  {"targetfacenum": int(decimate_to or 0), **QUADRIC_OPTIONS},
+                  bool(decimate_to) and len(f) > int(decimate_to or 0)))
     removed = {f"{name}_{what}": 0 for name, *_ in steps for what in ("vertices", "faces")}
     if len(f) == 0:
         return v, f, c.astype(np.uint8), removed

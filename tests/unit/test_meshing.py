@@ -277,3 +277,46 @@ def test_numpy_cleaner_decimates_to_the_target_on_the_surface():
     assert np.abs(r - 0.5).max() < 0.02  # the merged vertices stay near the sphere
     out = trimesh.Trimesh(vo, fo, process=False)
     assert abs(out.area - mesh.area) / mesh.area < 0.05
+
+
+def _noisy_sheet(n: int = 120, noise: float = 0.005, seed: int = 0):
+    """An open, gently curved 1.2 m sheet of 2(n-1)^2 faces with depth-like noise (metres)."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.linspace(0, 1.2, n), np.linspace(0, 1.2, n))
+    z = 0.05 * np.sin(4 * x) * np.cos(3 * y) + rng.normal(0, noise, x.shape)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = (idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(),
+                  idx[1:, 1:].ravel())
+    f = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return np.stack([x, y, z], -1).reshape(-1, 3), f
+
+
+@pytest.mark.parametrize("target", [2000, 500])
+def test_decimation_keeps_every_vertex_on_the_surface(target):
+    """Quadric decimation of a noisy open sheet: no vertex leaves the input surface (with the
+    quadric's optimal placement some landed 1.5-1.8 cm off it: spikes in a viewer)."""
+    o3d = pytest.importorskip("open3d")
+    v, f = _noisy_sheet()
+    vo, fo, _, removed = clean_mesh(v, f, np.zeros_like(v, dtype=np.uint8),
+                                    min_component_faces=0, decimate_to=target)
+    assert target * 0.9 <= len(fo) <= target and removed["decimation_faces"] == len(f) - len(fo)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(vo.astype(np.float32))).numpy()
+    assert d.max() < 1e-5, d.max()
+
+
+def test_decimation_options_do_not_carry_over_between_calls():
+    """pymeshlab keeps an option a call sets for later calls that leave it out: every call
+    spells out all of them, so the same input decimates the same way whatever ran before."""
+    pymeshlab = pytest.importorskip("pymeshlab")
+    v, f = _noisy_sheet(60)
+    col = np.zeros_like(v, dtype=np.uint8)
+    first = clean_mesh(v, f, col, min_component_faces=0, decimate_to=400)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=f))
+    ms.apply_filter("meshing_decimation_quadric_edge_collapse", targetfacenum=400,
+                    preserveboundary=True, optimalplacement=True, planarquadric=True)
+    again = clean_mesh(v, f, col, min_component_faces=0, decimate_to=400)
+    np.testing.assert_array_equal(first[0], again[0])
+    np.testing.assert_array_equal(first[1], again[1])
