@@ -369,7 +369,12 @@ class HealthConfig(Checked):
     """Verdict ``failed`` when at least this fraction of the frames are flagged (for a reason
     other than ``weak_geometry``)..."""
     failed_run: PosInt = 10
-    """... or this many consecutive frames."""
+    """... or this many consecutive frames, among them one flagged for more than ``loss_spike``
+    (``low_depth``, ``pose_jump`` or ``off_map``)..."""
+    loss_alone_fails: bool = False
+    """... or (true) flagged for anything but ``weak_geometry``, ``loss_spike`` alone included.
+    False: the loss climbs 20-50x over a dozen frames by itself while the camera turns to content
+    no frame has encoded yet (README, "Scan verdict"), which failed well-tracked scans."""
 
 
 @dataclass(frozen=True)

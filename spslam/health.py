@@ -20,8 +20,13 @@ Every tracked frame gets four measures (:class:`FrameHealth`), each compared wit
 
 The verdict (:func:`scan_verdict`) is ``failed`` when at least ``failed_fraction`` of the frames
 or ``failed_run`` consecutive frames are flagged for a failure (any reason but
-``weak_geometry``), ``suspect`` when at least ``suspect_frames`` are flagged for any reason,
-else ``ok``; it names the reasons and the flagged frames.
+``weak_geometry``), the run holding at least one frame flagged for more than its loss
+(``low_depth``, ``pose_jump`` or ``off_map``; ``health.loss_alone_fails`` lifts that), ``suspect``
+when at least ``suspect_frames`` are flagged for any reason, else ``ok``; it names the reasons
+and the flagged frames. The tracking loss climbs 20-50x over ten to twenty frames by itself
+when the camera turns to content no frame has encoded yet (and at the start of a scan, from
+the level of the first map's 300 iterations on frame 0): alone, such a run is a stretch to
+look at, not a failure; a tracker that lost the camera also jumps to catch up.
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ from spslam.geometry import backproject, pose7_to_matrix
 REASONS = ("low_depth", "loss_spike", "pose_jump", "off_map", "weak_geometry")
 WARNINGS = ("weak_geometry",)
 """Reasons that make a scan suspect but never failed."""
+LOSS_ONLY = ("loss_spike",)
+"""Reasons whose run alone does not fail a scan (unless ``health.loss_alone_fails``)."""
 
 
 @dataclass
@@ -151,14 +158,21 @@ class ScanVerdict:
                 "flagged_frames": list(self.flagged_frames), "counts": dict(self.counts)}
 
 
-def _longest_run(frames: list[int]) -> tuple[int, int]:
-    """(length, first frame) of the longest run of consecutive ids in sorted ``frames``."""
-    best, start, run, first = 0, -1, 0, -1
+def _runs(frames: list[int]) -> list[list[int]]:
+    """The runs of consecutive ids in sorted ``frames``."""
+    out: list[list[int]] = []
     for i, f in enumerate(frames):
-        run, first = (run + 1, first) if i and f == frames[i - 1] + 1 else (1, f)
-        if run > best:
-            best, start = run, first
-    return best, start
+        if i and f == frames[i - 1] + 1:
+            out[-1].append(f)
+        else:
+            out.append([f])
+    return out
+
+
+def _longest(runs: list[list[int]]) -> tuple[int, int]:
+    """(length, first frame) of the longest of ``runs`` (the first of equals); (0, -1) for none."""
+    best = max(runs, key=len, default=[])
+    return len(best), (best[0] if best else -1)
 
 
 def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
@@ -172,7 +186,11 @@ def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
     what = ", ".join(f"{r} {c}" for r, c in counts.items())
     reason = f"{len(flagged)} of {n} frames flagged ({what})"
     failing = [k for k, f in enumerate(frame_flags) if set(f) - set(WARNINGS)]
-    run, first = _longest_run(failing)
+    runs = _runs(failing)
+    more = set(WARNINGS) | set(LOSS_ONLY)
+    backed = [r for r in runs if hc.loss_alone_fails
+              or any(set(frame_flags[k]) - more for k in r)]
+    run, first = _longest(backed)
     if run >= hc.failed_run:
         return ScanVerdict("failed", f"{reason}; {run} in a row from frame {first}", flagged,
                            counts)
@@ -180,4 +198,8 @@ def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
         return ScanVerdict("failed", f"{reason}: at least {hc.failed_fraction:.0%} of the scan",
                            flagged, counts)
     verdict = "suspect" if len(flagged) >= hc.suspect_frames else "ok"
+    alone, at = _longest([r for r in runs if r not in backed])
+    if alone >= hc.failed_run:
+        reason += (f"; {alone} in a row from frame {at} with {', '.join(LOSS_ONLY)} alone (no "
+                   "low_depth, pose_jump or off_map among them: not a failure)")
     return ScanVerdict(verdict, reason, flagged, counts)

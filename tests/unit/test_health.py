@@ -116,3 +116,31 @@ def test_scan_verdict_rules():
     assert v.verdict == "failed" and "at least 50% of the scan" in v.reason
     assert v.as_dict() == {"verdict": "failed", "reason": v.reason,
                            "flagged_frames": list(range(1, n, 2)), "counts": {"low_depth": 10}}
+
+
+def test_a_run_of_loss_spikes_alone_is_suspect_not_failed():
+    """The loss climbs for a dozen frames by itself where the camera turns to content no frame
+    encoded: a run of loss_spike alone is suspect (named in the reason); the same run with one
+    frame that also jumped, lost the map or its depth fails; loss_alone_fails restores the
+    plain run rule."""
+    hc = HealthConfig(suspect_frames=1, failed_fraction=0.5, failed_run=4)
+    flags = [["loss_spike"] if 5 <= k < 12 else [] for k in range(20)]  # 7 in a row, 35 %
+    v = scan_verdict(flags, hc)
+    assert v.verdict == "suspect", v.reason
+    assert v.reason.endswith("7 in a row from frame 5 with loss_spike alone (no low_depth, "
+                             "pose_jump or off_map among them: not a failure)")
+    assert scan_verdict(flags, HealthConfig(suspect_frames=1, failed_fraction=0.5, failed_run=4,
+                                            loss_alone_fails=True)).verdict == "failed"
+    for extra in ("pose_jump", "off_map", "low_depth"):
+        backed = [list(f) for f in flags]
+        backed[9].append(extra)
+        v = scan_verdict(backed, hc)
+        assert v.verdict == "failed" and "7 in a row from frame 5" in v.reason, (extra, v.reason)
+    # a pose jump next to the run (not in it) does not lend it support
+    flags[14] = ["pose_jump"]
+    assert scan_verdict(flags, hc).verdict == "suspect"
+    flags[13] = ["weak_geometry"]  # nor across a warning-only frame
+    assert scan_verdict(flags, hc).verdict == "suspect"
+    # the fraction rule counts every failure flag, loss_spike alone included
+    many = [["loss_spike"] if k % 2 else [] for k in range(20)]
+    assert scan_verdict(many, hc).verdict == "failed"
