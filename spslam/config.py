@@ -369,8 +369,13 @@ class HealthConfig(Checked):
     """Verdict ``failed`` when at least this fraction of the frames are flagged (for a reason
     other than ``weak_geometry``)..."""
     failed_run: PosInt = 10
-    """... or this many consecutive frames, among them one flagged for more than ``loss_spike``
-    (``low_depth``, ``pose_jump`` or ``off_map``)..."""
+    """... or this many frames of a run (``failed_gap``), among them one flagged for more than
+    ``loss_spike`` (``low_depth``, ``pose_jump`` or ``off_map``)..."""
+    failed_gap: NonNegInt = 1
+    """A run of flagged frames goes on over at most this many unflagged frames at a time (0:
+    consecutive frames only). A tracker that lost the camera is not flagged on every frame: on
+    wide scene 11 with weak-geometry tracking off (47 cm) the frames around its failure at
+    124-135 were flagged on ten of twelve."""
     loss_alone_fails: bool = False
     """... or (true) flagged for anything but ``weak_geometry``, ``loss_spike`` alone included.
     False: the loss climbs 20-50x over a dozen frames by itself while the camera turns to content

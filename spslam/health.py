@@ -19,14 +19,15 @@ Every tracked frame gets four measures (:class:`FrameHealth`), each compared wit
   along it. Not a failure itself, a stretch where tracking leans on colour and the prediction.
 
 The verdict (:func:`scan_verdict`) is ``failed`` when at least ``failed_fraction`` of the frames
-or ``failed_run`` consecutive frames are flagged for a failure (any reason but
-``weak_geometry``), the run holding at least one frame flagged for more than its loss
-(``low_depth``, ``pose_jump`` or ``off_map``; ``health.loss_alone_fails`` lifts that), ``suspect``
-when at least ``suspect_frames`` are flagged for any reason, else ``ok``; it names the reasons
-and the flagged frames. The tracking loss climbs 20-50x over ten to twenty frames by itself
-when the camera turns to content no frame has encoded yet (and at the start of a scan, from
-the level of the first map's 300 iterations on frame 0): alone, such a run is a stretch to
-look at, not a failure; a tracker that lost the camera also jumps to catch up.
+are flagged for a failure (any reason but ``weak_geometry``), or ``failed_run`` frames of a run
+(consecutive but for single unflagged frames, ``failed_gap``) with at least one of them flagged
+for more than its loss (``low_depth``, ``pose_jump`` or ``off_map``;
+``health.loss_alone_fails`` lifts that); ``suspect`` when at least ``suspect_frames`` are
+flagged for any reason, else ``ok``; it names the reasons and the flagged frames. The tracking
+loss climbs 20-50x over ten to twenty frames by itself when the camera turns to content no frame
+has encoded yet (and at the start of a scan, from the level of the first map's 300 iterations
+on frame 0): alone, such a run is a stretch to look at, not a failure; a tracker that lost the
+camera also jumps to catch up.
 """
 
 from __future__ import annotations
@@ -158,21 +159,26 @@ class ScanVerdict:
                 "flagged_frames": list(self.flagged_frames), "counts": dict(self.counts)}
 
 
-def _runs(frames: list[int]) -> list[list[int]]:
-    """The runs of consecutive ids in sorted ``frames``."""
+def _runs(frames: list[int], gap: int = 0) -> list[list[int]]:
+    """The runs of sorted ids ``frames``: ids at most ``gap`` missing ids apart join a run."""
     out: list[list[int]] = []
-    for i, f in enumerate(frames):
-        if i and f == frames[i - 1] + 1:
+    for f in frames:
+        if out and f - out[-1][-1] <= gap + 1:
             out[-1].append(f)
         else:
             out.append([f])
     return out
 
 
-def _longest(runs: list[list[int]]) -> tuple[int, int]:
-    """(length, first frame) of the longest of ``runs`` (the first of equals); (0, -1) for none."""
-    best = max(runs, key=len, default=[])
-    return len(best), (best[0] if best else -1)
+def _run_text(run: list[int]) -> str:
+    if run[-1] - run[0] + 1 == len(run):
+        return f"{len(run)} in a row from frame {run[0]}"
+    return f"{len(run)} of frames {run[0]}-{run[-1]}"
+
+
+def _longest(runs: list[list[int]]) -> list[int]:
+    """The longest of ``runs`` (the first of equals); [] for none."""
+    return max(runs, key=len, default=[])
 
 
 def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
@@ -186,20 +192,19 @@ def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
     what = ", ".join(f"{r} {c}" for r, c in counts.items())
     reason = f"{len(flagged)} of {n} frames flagged ({what})"
     failing = [k for k, f in enumerate(frame_flags) if set(f) - set(WARNINGS)]
-    runs = _runs(failing)
+    runs = _runs(failing, hc.failed_gap)
     more = set(WARNINGS) | set(LOSS_ONLY)
     backed = [r for r in runs if hc.loss_alone_fails
               or any(set(frame_flags[k]) - more for k in r)]
-    run, first = _longest(backed)
-    if run >= hc.failed_run:
-        return ScanVerdict("failed", f"{reason}; {run} in a row from frame {first}", flagged,
-                           counts)
+    run = _longest(backed)
+    if len(run) >= hc.failed_run:
+        return ScanVerdict("failed", f"{reason}; {_run_text(run)}", flagged, counts)
     if len(failing) >= hc.failed_fraction * n:
         return ScanVerdict("failed", f"{reason}: at least {hc.failed_fraction:.0%} of the scan",
                            flagged, counts)
     verdict = "suspect" if len(flagged) >= hc.suspect_frames else "ok"
-    alone, at = _longest([r for r in runs if r not in backed])
-    if alone >= hc.failed_run:
-        reason += (f"; {alone} in a row from frame {at} with {', '.join(LOSS_ONLY)} alone (no "
-                   "low_depth, pose_jump or off_map among them: not a failure)")
+    alone = _longest([r for r in runs if r not in backed])
+    if len(alone) >= hc.failed_run:
+        reason += (f"; {_run_text(alone)} with {', '.join(LOSS_ONLY)} alone (no low_depth, "
+                   "pose_jump or off_map among them: not a failure)")
     return ScanVerdict(verdict, reason, flagged, counts)

@@ -82,14 +82,18 @@ def test_weak_geometry_makes_a_scan_suspect_never_failed():
     v = scan_verdict(flags, hc)
     assert v.verdict == "suspect" and v.counts == {"weak_geometry": 12}
     assert v.flagged_frames == list(range(5, 17))
-    # it does not join failure flags into a run either: 3 + 3 around weak frames is no run of 4
+    # a weak frame is no failure frame: between two runs of 3 it is a gap, which joins them
+    # into a run of 6 (failed_gap 1) or not (0)
     flags = [[] for _ in range(20)]
     for k in (2, 3, 4, 6, 7, 8):
-        flags[k] = ["loss_spike"]
+        flags[k] = ["pose_jump"]
     flags[5] = ["weak_geometry"]
-    assert scan_verdict(flags, hc).verdict == "suspect"
-    flags[5] = ["weak_geometry", "pose_jump"]  # a failure flag on the weak frame: a run of 7
     v = scan_verdict(flags, hc)
+    assert v.verdict == "failed" and "6 of frames 2-8" in v.reason, v.reason
+    strict = HealthConfig(suspect_frames=1, failed_fraction=0.5, failed_run=4, failed_gap=0)
+    assert scan_verdict(flags, strict).verdict == "suspect"
+    flags[5] = ["weak_geometry", "pose_jump"]  # a failure flag on the weak frame: a run of 7
+    v = scan_verdict(flags, strict)
     assert v.verdict == "failed" and "7 in a row from frame 2" in v.reason
 
 
@@ -113,6 +117,9 @@ def test_scan_verdict_rules():
     assert v.verdict == "failed" and "4 in a row from frame 12" in v.reason
     flags = [["low_depth"] if k % 2 else [] for k in range(n)]  # half, never two in a row
     v = scan_verdict(flags, hc)
+    assert v.verdict == "failed" and "10 of frames 1-19" in v.reason  # a run over gaps of 1
+    v = scan_verdict(flags, HealthConfig(suspect_frames=2, failed_fraction=0.5, failed_run=4,
+                                         failed_gap=0))
     assert v.verdict == "failed" and "at least 50% of the scan" in v.reason
     assert v.as_dict() == {"verdict": "failed", "reason": v.reason,
                            "flagged_frames": list(range(1, n, 2)), "counts": {"low_depth": 10}}
@@ -144,3 +151,18 @@ def test_a_run_of_loss_spikes_alone_is_suspect_not_failed():
     # the fraction rule counts every failure flag, loss_spike alone included
     many = [["loss_spike"] if k % 2 else [] for k in range(20)]
     assert scan_verdict(many, hc).verdict == "failed"
+
+
+def test_a_failed_run_goes_over_single_unflagged_frames():
+    hc = HealthConfig(suspect_frames=1, failed_fraction=0.9, failed_run=4)
+    flags = [[] for _ in range(30)]
+    for k in (3, 5, 7):  # three flagged frames over single gaps: no run of 4
+        flags[k] = ["off_map"]
+    assert scan_verdict(flags, hc).verdict == "suspect"
+    flags[8] = ["off_map"]  # 3, 5, 7, 8: four
+    v = scan_verdict(flags, hc)
+    assert v.verdict == "failed" and "4 of frames 3-8" in v.reason, v.reason
+    flags[5], flags[6] = [], ["off_map"]  # 3 _ _ 6 7 8: two unflagged frames end a run
+    assert scan_verdict(flags, hc).verdict == "suspect"
+    assert scan_verdict(flags, HealthConfig(suspect_frames=1, failed_fraction=0.9, failed_run=4,
+                                            failed_gap=2)).verdict == "failed"
