@@ -242,6 +242,9 @@ class TrackingConfig(Checked):
     (``health.loss_window`` frames, the ``loss_spike`` flag's rule) from the odometry start, with
     ``iters_no_velocity`` iterations, and keep the result of lower loss; 0 (the paper) turns it
     off. Not in the paper."""
+    recover_rise: NonNeg = 0.0
+    """With ``recover_ratio``: re-track only when the loss is also above this multiple of the
+    median of the last 3 tracked frames' losses (a sudden rise). 0: off."""
 
 
 @dataclass(frozen=True)

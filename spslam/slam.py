@@ -59,6 +59,10 @@ from spslam.tracking import constant_velocity, track_frame, trust_region
 IDENTITY7 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 
 
+RISE_WINDOW = 3
+"""Frames of the short median of ``tracking.recover_rise``."""
+
+
 @dataclass
 class FrameStats:
     """Per-frame record of the loop (plain data)."""
@@ -305,6 +309,9 @@ class SpSlam:
         ratio = loss_ratio(res.loss, [s.track_loss for s in self.stats], hc.loss_window,
                            hc.loss_min_history)
         if not ratio > tc.recover_ratio:  # NaN (too little history) too
+            return res, n_iters
+        if tc.recover_rise > 0 and not loss_ratio(
+                res.loss, [s.track_loss for s in self.stats], RISE_WINDOW, 1) > tc.recover_rise:
             return res, n_iters
         alt = self._odometry_start(rgb, depth, init)
         if alt is init:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pipeline.recipes import load_recipe
-from spslam.slam import SpSlam
+from spslam.slam import IDENTITY7, SpSlam
 
 FAST = ["mapping.iters_first=3", "mapping.iters=2", "tracking.iters=2", "tracking.pixels=64",
         "mapping.pixels=128", "pixeldb.per_frame=300"]
@@ -263,3 +263,36 @@ def test_map_seen_counts_observed_voxels_only(frames):
     assert far < 0.2
     empty = _run(seq, K, ["tracking.enabled=false"], n=0)
     assert math.isnan(map_seen(empty.field.volume, depth, K, pose, v.min_depth, v.max_depth, 1))
+
+
+@pytest.mark.parametrize("rise, climb_recovers", [(0.0, True), (2.0, False)])
+def test_recovery_on_a_sudden_rise_only_with_recover_rise(frames, rise, climb_recovers):
+    """tracking.recover_rise: a loss 3x over the running median after a steady climb of 1.3x
+    a frame (new content coming into view) is re-tracked only without it; a jump after a
+    steady run is re-tracked either way."""
+    from types import SimpleNamespace
+
+    from spslam.slam import FrameStats
+
+    seq, K = frames
+    slam = _run(seq, K, [f"tracking.recover_rise={rise}"], n=0)
+    calls = []
+
+    def start(rgb, depth, init):
+        calls.append(1)
+        return init  # "no odometry": _recover keeps the first result
+
+    slam._odometry_start = start
+    rgb, depth, _ = seq[0]
+    init = torch.tensor(IDENTITY7)
+
+    def recovered(history, loss):
+        calls.clear()
+        slam.stats = [FrameStats(k, x, 10, 0.0, 0, 0.0, 0.0, 0) for k, x in enumerate(history)]
+        slam._recover(len(history), rgb, depth, init, SimpleNamespace(loss=loss), 10, 40)
+        return bool(calls)
+
+    climb = [0.01 * 1.3 ** k for k in range(20)]
+    assert recovered(climb, climb[-1] * 1.3) is climb_recovers
+    assert recovered([0.3, 0.4, 0.35, 0.5] * 5, 2.0)
+    assert not recovered([0.3, 0.4, 0.35, 0.5] * 5, 0.5)
