@@ -244,7 +244,9 @@ class TrackingConfig(Checked):
     off. Not in the paper."""
     recover_rise: NonNeg = 0.0
     """With ``recover_ratio``: re-track only when the loss is also above this multiple of the
-    median of the last 3 tracked frames' losses (a sudden rise). 0: off."""
+    median of the last 3 tracked frames' losses (a sudden rise). 0: off. Measured with 2
+    (README, "Defaults, measured"): it spares the generated scenes 19-43 % of their tracking
+    iterations at no cost in accuracy, but TUM fr1/rpy lost its four re-tracks and 1 cm."""
 
 
 @dataclass(frozen=True)

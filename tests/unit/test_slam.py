@@ -113,7 +113,7 @@ def test_fusion_off_only_inserts(frames):
 
 
 PAPER = ["tracking.odometry=none", "tracking.recover_ratio=0", "tracking.weak_geometry=0"]
-ODOMETRY = ["tracking.odometry=always", "tracking.recover_ratio=1.0"]
+ODOMETRY = ["tracking.odometry=always", "tracking.recover_ratio=1.0", "tracking.recover_rise=0"]
 
 
 @pytest.mark.parametrize("extra", [PAPER, ODOMETRY], ids=["paper", "odometry"])
