@@ -171,6 +171,7 @@ def _runs(frames: list[int], gap: int = 0) -> list[list[int]]:
 
 
 def _run_text(run: list[int]) -> str:
+    """"12 in a row from frame 5", or "10 of frames 124-135" for a run with gaps."""
     if run[-1] - run[0] + 1 == len(run):
         return f"{len(run)} in a row from frame {run[0]}"
     return f"{len(run)} of frames {run[0]}-{run[-1]}"
@@ -192,10 +193,12 @@ def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
     what = ", ".join(f"{r} {c}" for r, c in counts.items())
     reason = f"{len(flagged)} of {n} frames flagged ({what})"
     failing = [k for k, f in enumerate(frame_flags) if set(f) - set(WARNINGS)]
-    runs = _runs(failing, hc.failed_gap)
     more = set(WARNINGS) | set(LOSS_ONLY)
-    backed = [r for r in runs if hc.loss_alone_fails
-              or any(set(frame_flags[k]) - more for k in r)]
+    backed: list[list[int]] = []
+    alone: list[list[int]] = []  # runs of loss spikes and nothing more
+    for r in _runs(failing, hc.failed_gap):
+        supported = hc.loss_alone_fails or any(set(frame_flags[k]) - more for k in r)
+        (backed if supported else alone).append(r)
     run = _longest(backed)
     if len(run) >= hc.failed_run:
         return ScanVerdict("failed", f"{reason}; {_run_text(run)}", flagged, counts)
@@ -203,8 +206,8 @@ def scan_verdict(frame_flags: list[list[str]], hc: HealthConfig) -> ScanVerdict:
         return ScanVerdict("failed", f"{reason}: at least {hc.failed_fraction:.0%} of the scan",
                            flagged, counts)
     verdict = "suspect" if len(flagged) >= hc.suspect_frames else "ok"
-    alone = _longest([r for r in runs if r not in backed])
-    if len(alone) >= hc.failed_run:
-        reason += (f"; {_run_text(alone)} with {', '.join(LOSS_ONLY)} alone (no low_depth, "
+    loss_run = _longest(alone)
+    if len(loss_run) >= hc.failed_run:
+        reason += (f"; {_run_text(loss_run)} with {', '.join(LOSS_ONLY)} alone (no low_depth, "
                    "pose_jump or off_map among them: not a failure)")
     return ScanVerdict(verdict, reason, flagged, counts)

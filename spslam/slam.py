@@ -306,12 +306,12 @@ class SpSlam:
         """``tracking.recover_ratio``: re-track frame k from the odometry start when its tracked
         loss spiked; the result of lower loss and the iterations spent in all."""
         tc, hc = self.cfg.tracking, self.cfg.health
-        ratio = loss_ratio(res.loss, [s.track_loss for s in self.stats], hc.loss_window,
-                           hc.loss_min_history)
+        history = [s.track_loss for s in self.stats]
+        ratio = loss_ratio(res.loss, history, hc.loss_window, hc.loss_min_history)
         if not ratio > tc.recover_ratio:  # NaN (too little history) too
             return res, n_iters
-        if tc.recover_rise > 0 and not loss_ratio(
-                res.loss, [s.track_loss for s in self.stats], RISE_WINDOW, 1) > tc.recover_rise:
+        if tc.recover_rise > 0 and not loss_ratio(res.loss, history, RISE_WINDOW, 1) \
+                > tc.recover_rise:
             return res, n_iters
         alt = self._odometry_start(rgb, depth, init)
         if alt is init:
