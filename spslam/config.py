@@ -155,14 +155,12 @@ class RenderConfig(Checked):
     (:func:`spslam.native.render_loss`: the same loss and pose gradient to float rounding, about
     1.5 times faster per iteration) where it applies (the CPU with the C kernels, decoders of
     :func:`spslam.field.mlp` with no point input); False: the torch code."""
-    fused_mapping: bool = False
+    fused_mapping: bool = True
     """Mapping and refinement too (:func:`spslam.native.render_grads`: the field's and poses'
-    gradients, equal to the torch code's to float rounding; about 1.15 times faster per
-    iteration), where it applies as for ``fused``. Off by default: on the clean generated scene
-    the slam pass with it was less accurate in ten seeds of twelve, by 0.05 cm on average,
-    though every iteration agrees with the torch code to float rounding, and one ray group
-    instead of two (rounding only) moved the same seeds as much the other way: to be decided
-    on other scenes (README, Status)."""
+    gradients, equal to the torch code's to float rounding; about 1.1 times faster per
+    iteration), where it applies as for ``fused``. On the tuning split (tune-wide, 2026-12-23)
+    the slam pass with it was as accurate as with the torch code (better in 5 of 8 cases, the
+    means within 0.1 cm); False: the torch code (README, "Defaults, measured")."""
 
 
 @dataclass(frozen=True)
