@@ -207,7 +207,8 @@ class SceneField(nn.Module):
                 # of voxels with a missing corner are encoded (every point pooled into a missing
                 # corner lies in such a voxel, so the new corners' codes are unchanged)
                 corners = pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
-                missing = ~found[torch.searchsorted(uniq, corners)]
+                at = native.search_sorted(uniq, corners)
+                missing = ~found[torch.searchsorted(uniq, corners) if at is None else at]
                 sel = missing.any(dim=1)[vinv]
                 p_w, n_w = p_w[sel], n_w[sel]
             keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,

@@ -143,7 +143,10 @@ class SparseVolume(nn.Module):
         sk = self._sorted_keys
         if sk.numel() == 0:
             return torch.zeros_like(keys), torch.zeros_like(keys, dtype=torch.bool)
-        pos = torch.searchsorted(sk, keys.contiguous()).clamp_max(sk.numel() - 1)
+        pos = native.search_sorted(sk, keys)
+        if pos is None:
+            pos = torch.searchsorted(sk, keys.contiguous())
+        pos = pos.clamp_max(sk.numel() - 1)
         found = sk[pos] == keys
         rows = torch.where(found, self._sorted_rows[pos], torch.zeros_like(pos))
         return rows, found

@@ -81,7 +81,8 @@ class VoxelIndex:
         sk = self._sorted_blocks
         if sk.numel() == 0:
             return torch.zeros_like(blocks), torch.zeros_like(blocks, dtype=torch.bool)
-        pos = torch.searchsorted(sk, blocks).clamp_max(sk.numel() - 1)
+        pos = native.search_sorted(sk, blocks)
+        pos = (torch.searchsorted(sk, blocks) if pos is None else pos).clamp_max(sk.numel() - 1)
         found = sk[pos] == blocks
         return torch.where(found, self._sorted_block_rows[pos], 0), found
 

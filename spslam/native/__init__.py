@@ -41,7 +41,7 @@ from ..threads import GrowingPool
 
 __all__ = ["available", "usable", "set_enabled", "use", "voxel_find", "trilerp", "triplane",
            "render_loss", "render_grads", "FieldGrads", "RenderTables", "pack_mlp", "unpack_mlp",
-           "dilate_missing", "merge_sorted", "voxel_corners"]
+           "dilate_missing", "merge_sorted", "search_sorted", "voxel_corners"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _INCLUDES = (Path(__file__).with_name("render.inc"),)
@@ -136,6 +136,7 @@ def _declare(lib):
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, N
     lib.keys_merge.argtypes, lib.keys_merge.restype = [P, P, N, P, P, N, P, P], None
+    lib.keys_search.argtypes, lib.keys_search.restype = [P, N, P, N, P], None
     return lib
 
 
@@ -256,6 +257,23 @@ def dilate_missing(keys: Tensor, radius: int, existing: Tensor) -> Tensor | None
     out = torch.empty(cur.numel(), dtype=torch.int64)
     n = lib.keys_missing(_ptr(cur), cur.numel(), _ptr(existing), existing.numel(), _ptr(out))
     return out[:n].clone()
+
+
+def search_sorted(sorted_keys: Tensor, queries: Tensor) -> Tensor | None:
+    """``torch.searchsorted(sorted_keys, queries)`` (the leftmost positions, int64, the queries'
+    shape) of int64 ``queries`` in the sorted int64 ``sorted_keys``, walking the keys once where
+    the queries are ascending (the volume's lookups: sorted key sets) instead of bisecting all of
+    them for each. None where the kernels do not apply (the caller's torch code runs)."""
+    if not _state["enabled"] or any(t.device.type != "cpu" or t.dtype != torch.int64
+                                    for t in (sorted_keys, queries)) or sorted_keys.ndim != 1:
+        return None
+    lib = _load()
+    if lib is None:
+        return None
+    sk, q = sorted_keys.contiguous(), queries.contiguous()
+    out = torch.empty(q.shape, dtype=torch.int64)
+    lib.keys_search(_ptr(sk), sk.numel(), _ptr(q), q.numel(), _ptr(out))
+    return out
 
 
 def merge_sorted(keys: Tensor, rows: Tensor, add: Tensor, first_row: int

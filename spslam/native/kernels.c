@@ -386,6 +386,33 @@ int64_t keys_missing(const int64_t *in, int64_t n, const int64_t *sorted, int64_
 }
 
 
+/* For every query q[i] the leftmost position in sorted[0..m) whose key is >= q[i] (m where none
+ * is), what torch.searchsorted(sorted, q) gives, into pos. Queries in ascending order (the
+ * volume's lookups: sorted key sets) gallop from the last position, O(n log(m / n)) and in
+ * memory order; a query below its predecessor bisects the whole range. */
+void keys_search(const int64_t *sorted, int64_t m, const int64_t *q, int64_t n, int64_t *pos) {
+    int64_t j = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t key = q[i];
+        int64_t lo, hi;
+        if (i > 0 && key >= q[i - 1]) { /* sorted[j - 1] < q[i - 1] <= key: search [j, m] */
+            lo = j;
+            int64_t step = 1;
+            hi = j;
+            while (hi < m && sorted[hi] < key) { lo = hi + 1; hi = j + step; step <<= 1; }
+            if (hi > m) hi = m;
+        } else {
+            lo = 0;
+            hi = m;
+        }
+        while (lo < hi) { /* sorted[lo - 1] < key <= sorted[hi] (bounds as m, -inf) */
+            int64_t mid = lo + (hi - lo) / 2;
+            if (sorted[mid] < key) lo = mid + 1; else hi = mid;
+        }
+        pos[i] = j = lo;
+    }
+}
+
 /* The sorted union of sorted[0..m) (their rows in rows[0..m)) and the new keys add[0..n)
  * (sorted, none of them in sorted; rows first_row, first_row + 1, ... in their given order),
  * into out_keys / out_rows (room for m + n): the volume's lookup index after an append. */

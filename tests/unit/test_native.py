@@ -297,3 +297,27 @@ def test_voxel_corners_equal_the_unique_corner_keys():
     want = torch.unique(pack_coords(unpack_keys(vox)[:, None, :] + CORNER_OFFSETS))
     assert torch.equal(native.voxel_corners(vox), want)
     assert native.voxel_corners(vox[:0]).numel() == 0
+
+
+@pytest.mark.parametrize("m,n", [(0, 5), (1, 3), (1000, 0), (1000, 7), (5000, 4000), (50, 900)])
+def test_search_sorted_equals_torch_searchsorted(m, n):
+    g = torch.Generator().manual_seed(m + n)
+    keys = torch.unique(torch.randint(-(1 << 40), 1 << 40, (m,), generator=g))
+    # queries: keys themselves, their neighbours, values beyond both ends, repeats
+    pool = torch.cat([keys, keys + 1, keys - 1, torch.tensor([-(1 << 62), 1 << 62, 0])])
+    pick = torch.randint(0, pool.numel(), (n,), generator=g)
+    for q in (torch.sort(pool[pick]).values, pool[pick], torch.sort(pool[pick]).values.flip(0),
+              pool[pick].reshape(-1, 1).expand(-1, 2).reshape(-1)):
+        got = native.search_sorted(keys, q)
+        assert got is not None and got.shape == q.shape
+        assert torch.equal(got, torch.searchsorted(keys, q))
+    q2 = pool[pick[: n - n % 2]].reshape(-1, 2)  # any shape
+    assert torch.equal(native.search_sorted(keys, q2), torch.searchsorted(keys, q2.contiguous()))
+
+
+def test_search_sorted_leaves_other_tensors_to_the_torch_code():
+    keys = torch.arange(10)
+    assert native.search_sorted(keys.float(), torch.ones(3)) is None
+    assert native.search_sorted(keys.to(torch.int32), torch.ones(3, dtype=torch.int32)) is None
+    with native.use(False):
+        assert native.search_sorted(keys, keys) is None
