@@ -21,6 +21,15 @@
 #define CLONED __attribute__((target_clones("arch=x86-64-v3", "default")))
 #endif
 
+/* VECTOR: compiled twice too, for AVX2 without FMA and for the baseline: wider vectors of the
+ * same IEEE multiplies and adds (no fused multiply-add to contract them into), so both clones
+ * give the same bits; the lookups' kernels, whose results the tests and the checkpoints pin. */
+#ifdef SPSLAM_NO_CLONES
+#define VECTOR
+#else
+#define VECTOR __attribute__((target_clones("avx2", "default")))
+#endif
+
 #define COORD_LIMIT (1LL << 20)
 #define BITS 21
 #define BLOCK_SHIFT 3
@@ -134,7 +143,7 @@ static inline void trilinear_##S(const T *p, T vs, T *w, T (*dw)[3]) {          
 }                                                                                                  \
                                                                                                    \
 /* out[n] = sum_c w_c(p_n) table[rows[vpos[n], c]] */                                              \
-void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const int64_t *vpos,      \
+VECTOR void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const int64_t *vpos,      \
                      double voxel_size, const T *pts, int64_t lo, int64_t hi, T *restrict out) {   \
     const T vs = (T)voxel_size;                                                                    \
     for (int64_t n = lo; n < hi; n++) {                                                            \
@@ -152,7 +161,7 @@ void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const i
 }                                                                                                  \
                                                                                                    \
 /* gradient w.r.t. the points: g_pts[n] = sum_c <grad[n], table[row_c]> dw_c / voxel_size */       \
-void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,                       \
+VECTOR void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,                       \
                          const int64_t *vpos, double voxel_size, const T *pts, int64_t lo,         \
                          int64_t hi, const T *grad, T *g_pts) {                                    \
     const T vs = (T)voxel_size;                                                                    \
@@ -172,7 +181,7 @@ void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,    
 }                                                                                                  \
                                                                                                    \
 /* g_table[row_c, k0:k1] += w_c(p_n) grad[n, k0:k1] for every point n in order */                  \
-void trilerp_bwd_table_##S(int64_t d, const int64_t *vox_rows, const int64_t *vpos,                \
+VECTOR void trilerp_bwd_table_##S(int64_t d, const int64_t *vox_rows, const int64_t *vpos,                \
                            double voxel_size, const T *pts, int64_t m, const T *restrict grad,     \
                            int64_t k0, int64_t k1, T *restrict g_table) {                          \
     const T vs = (T)voxel_size;                                                                    \
@@ -249,7 +258,7 @@ static inline void plane_stage_##S(corners_##S *ring, int64_t n, int64_t hi, con
         if (c->rows[k] >= 0) __builtin_prefetch(table + row_bytes * c->rows[k]);                   \
 }                                                                                                  \
                                                                                                    \
-void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int64_t *size,        \
+VECTOR void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int64_t *size,        \
                       double cell, const T *pts, int64_t lo, int64_t hi, T *restrict out) {        \
     const T ce = (T)cell;                                                                          \
     corners_##S ring[RING];                                                                        \
@@ -271,7 +280,7 @@ void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int
     }                                                                                              \
 }                                                                                                  \
                                                                                                    \
-void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,                         \
+VECTOR void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,                         \
                           const int64_t *size, double cell, const T *pts, int64_t lo,              \
                           int64_t hi, const T *grad, T *g_pts) {                                   \
     const T ce = (T)cell;                                                                          \
@@ -295,7 +304,7 @@ void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,      
     }                                                                                              \
 }                                                                                                  \
                                                                                                    \
-void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *size,                 \
+VECTOR void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *size,                 \
                            double cell, const T *pts, int64_t m, const T *restrict grad,           \
                            int64_t k0, int64_t k1, T *restrict g_feat) {                           \
     const T ce = (T)cell;                                                                          \

@@ -235,6 +235,40 @@ def test_without_the_clones_the_build_falls_back_to_one_baseline_build(tmp_path,
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+def _lookups(dtype):
+    """Both lookups' outputs and gradients (table and points), on points in and around them."""
+    vol, tp = _volume(dtype), _triplane(dtype)
+    feat, _, _, g_pts, g_emb = _query(vol, _points(3000, dtype), True)
+    g = torch.Generator().manual_seed(5)
+    p = (torch.rand(2000, 3, generator=g, dtype=dtype) * 0.5
+         + torch.tensor([-0.25, -0.05, 0.25], dtype=dtype)).requires_grad_(True)
+    feats = tp.features.detach().clone().requires_grad_(True)
+    out = native.triplane(feats, p, tp.origin, tp.size, tp.cell)
+    (out * torch.arange(out.numel(), dtype=dtype).reshape(out.shape).cos()).sum().backward()
+    return feat, g_pts, g_emb, out.detach(), p.grad, feats.grad
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_lookups_vector_clones_give_the_baseline_builds_bits(tmp_path, monkeypatch, dtype):
+    """The lookups' kernels run as an AVX2 clone where the CPU has it: wider vectors of the same
+    multiplies and adds, no fused multiply-add, so the same bits as the baseline build."""
+    monkeypatch.setenv("SPSLAM_NATIVE_DIR", str(tmp_path))
+    real = subprocess.run
+
+    def run(cmd, **kw):
+        if "-DSPSLAM_NO_CLONES" not in cmd:
+            raise subprocess.CalledProcessError(1, cmd)
+        return real(cmd, **kw)
+
+    want = _lookups(dtype)
+    monkeypatch.setattr(native.subprocess, "run", run)
+    lib = native._build(native.source_bytes())
+    monkeypatch.setitem(native._state, "lib", native._declare(ctypes.CDLL(str(lib))))
+    got = _lookups(dtype)
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("radius", [0, 1, 3])
 def test_dilate_missing_equals_the_torch_dilation_minus_the_existing_keys(radius):
     g = torch.Generator().manual_seed(radius)
