@@ -160,7 +160,9 @@ class RenderConfig(Checked):
     gradients, equal to the torch code's to float rounding; about 1.1 times faster per
     iteration), where it applies as for ``fused``. On the tuning split (tune-wide, 2026-12-23)
     the slam pass with it was as accurate as with the torch code (better in 5 of 8 cases, the
-    means within 0.1 cm); False: the torch code (README, "Defaults, measured")."""
+    means within 0.1 cm; the default scene's seeds, which move together under rounding-only
+    changes, came out about 0.05 cm worse); False: the torch code (README, "Defaults,
+    measured")."""
 
 
 @dataclass(frozen=True)
