@@ -26,6 +26,7 @@ from .config import Config, LearningRates
 from .encoder import PointEncoder, encode_frame, frame_points, seeded_init_
 from .gather import sync_free
 from .geometry import pose7_to_matrix
+from .keys import search_keys
 from .triplane import Triplane
 from .volume import (
     CORNER_OFFSETS,
@@ -207,8 +208,7 @@ class SceneField(nn.Module):
                 # of voxels with a missing corner are encoded (every point pooled into a missing
                 # corner lies in such a voxel, so the new corners' codes are unchanged)
                 corners = pack_coords(ijk[:, None, :] + CORNER_OFFSETS.to(dev))  # (V, 8)
-                at = native.search_sorted(uniq, corners)
-                missing = ~found[torch.searchsorted(uniq, corners) if at is None else at]
+                missing = ~found[search_keys(uniq, corners)]
                 sel = missing.any(dim=1)[vinv]
                 p_w, n_w = p_w[sel], n_w[sel]
             keys, codes, weights = encode_frame(p_w, n_w, v.voxel_size, encoder,

@@ -9,7 +9,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["CORNER_OFFSETS", "COORD_LIMIT", "pack_coords", "unpack_keys"]
+from . import native
+
+__all__ = ["CORNER_OFFSETS", "COORD_LIMIT", "pack_coords", "unpack_keys", "search_keys"]
 
 _BITS = 21
 COORD_LIMIT = 1 << (_BITS - 1)
@@ -38,3 +40,10 @@ def unpack_keys(keys: Tensor) -> Tensor:
     keys = keys.long()
     return torch.stack([(keys >> (2 * _BITS)) & _MASK, (keys >> _BITS) & _MASK, keys & _MASK],
                        dim=-1) - COORD_LIMIT
+
+
+def search_keys(sorted_keys: Tensor, queries: Tensor) -> Tensor:
+    """``torch.searchsorted(sorted_keys, queries)`` of int64 keys, by
+    :func:`spslam.native.search_sorted` (one walk for sorted queries) where it applies."""
+    pos = native.search_sorted(sorted_keys, queries)
+    return torch.searchsorted(sorted_keys, queries.contiguous()) if pos is None else pos

@@ -39,7 +39,7 @@ from torch import Tensor, nn
 
 from . import native
 from .gather import weighted_gather
-from .keys import COORD_LIMIT, CORNER_OFFSETS, pack_coords, unpack_keys
+from .keys import COORD_LIMIT, CORNER_OFFSETS, pack_coords, search_keys, unpack_keys
 from .voxel_index import VoxelIndex, complete_voxels
 
 __all__ = ["CORNER_OFFSETS", "pack_coords", "unpack_keys", "dilate_keys", "point_voxels",
@@ -143,10 +143,7 @@ class SparseVolume(nn.Module):
         sk = self._sorted_keys
         if sk.numel() == 0:
             return torch.zeros_like(keys), torch.zeros_like(keys, dtype=torch.bool)
-        pos = native.search_sorted(sk, keys)
-        if pos is None:
-            pos = torch.searchsorted(sk, keys.contiguous())
-        pos = pos.clamp_max(sk.numel() - 1)
+        pos = search_keys(sk, keys).clamp_max(sk.numel() - 1)
         found = sk[pos] == keys
         rows = torch.where(found, self._sorted_rows[pos], torch.zeros_like(pos))
         return rows, found

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from . import native
-from .keys import CORNER_OFFSETS, pack_coords, unpack_keys
+from .keys import CORNER_OFFSETS, pack_coords, search_keys, unpack_keys
 
 __all__ = ["BLOCK", "VoxelIndex", "complete_voxels"]
 
@@ -81,8 +81,7 @@ class VoxelIndex:
         sk = self._sorted_blocks
         if sk.numel() == 0:
             return torch.zeros_like(blocks), torch.zeros_like(blocks, dtype=torch.bool)
-        pos = native.search_sorted(sk, blocks)
-        pos = (torch.searchsorted(sk, blocks) if pos is None else pos).clamp_max(sk.numel() - 1)
+        pos = search_keys(sk, blocks).clamp_max(sk.numel() - 1)
         found = sk[pos] == blocks
         return torch.where(found, self._sorted_block_rows[pos], 0), found
 

@@ -143,7 +143,8 @@ static inline void trilinear_##S(const T *p, T vs, T *w, T (*dw)[3]) {          
 }                                                                                                  \
                                                                                                    \
 /* out[n] = sum_c w_c(p_n) table[rows[vpos[n], c]] */                                              \
-VECTOR void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const int64_t *vpos,      \
+VECTOR                                                                                             \
+void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const int64_t *vpos,      \
                      double voxel_size, const T *pts, int64_t lo, int64_t hi, T *restrict out) {   \
     const T vs = (T)voxel_size;                                                                    \
     for (int64_t n = lo; n < hi; n++) {                                                            \
@@ -161,7 +162,8 @@ VECTOR void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, 
 }                                                                                                  \
                                                                                                    \
 /* gradient w.r.t. the points: g_pts[n] = sum_c <grad[n], table[row_c]> dw_c / voxel_size */       \
-VECTOR void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,                       \
+VECTOR                                                                                             \
+void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,                       \
                          const int64_t *vpos, double voxel_size, const T *pts, int64_t lo,         \
                          int64_t hi, const T *grad, T *g_pts) {                                    \
     const T vs = (T)voxel_size;                                                                    \
@@ -181,7 +183,8 @@ VECTOR void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_ro
 }                                                                                                  \
                                                                                                    \
 /* g_table[row_c, k0:k1] += w_c(p_n) grad[n, k0:k1] for every point n in order */                  \
-VECTOR void trilerp_bwd_table_##S(int64_t d, const int64_t *vox_rows, const int64_t *vpos,                \
+VECTOR                                                                                             \
+void trilerp_bwd_table_##S(int64_t d, const int64_t *vox_rows, const int64_t *vpos,                \
                            double voxel_size, const T *pts, int64_t m, const T *restrict grad,     \
                            int64_t k0, int64_t k1, T *restrict g_table) {                          \
     const T vs = (T)voxel_size;                                                                    \
@@ -258,7 +261,8 @@ static inline void plane_stage_##S(corners_##S *ring, int64_t n, int64_t hi, con
         if (c->rows[k] >= 0) __builtin_prefetch(table + row_bytes * c->rows[k]);                   \
 }                                                                                                  \
                                                                                                    \
-VECTOR void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int64_t *size,        \
+VECTOR                                                                                             \
+void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int64_t *size,        \
                       double cell, const T *pts, int64_t lo, int64_t hi, T *restrict out) {        \
     const T ce = (T)cell;                                                                          \
     corners_##S ring[RING];                                                                        \
@@ -280,7 +284,8 @@ VECTOR void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, co
     }                                                                                              \
 }                                                                                                  \
                                                                                                    \
-VECTOR void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,                         \
+VECTOR                                                                                             \
+void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,                         \
                           const int64_t *size, double cell, const T *pts, int64_t lo,              \
                           int64_t hi, const T *grad, T *g_pts) {                                   \
     const T ce = (T)cell;                                                                          \
@@ -304,7 +309,8 @@ VECTOR void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin
     }                                                                                              \
 }                                                                                                  \
                                                                                                    \
-VECTOR void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *size,                 \
+VECTOR                                                                                             \
+void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *size,                 \
                            double cell, const T *pts, int64_t m, const T *restrict grad,           \
                            int64_t k0, int64_t k1, T *restrict g_feat) {                           \
     const T ce = (T)cell;                                                                          \
