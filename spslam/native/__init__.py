@@ -116,9 +116,9 @@ def _declare(lib):
         # table, d, aux0, aux1, scale, points, lo, hi, grad, g_points
         "trilerp_bwd_pts": [P, N, P, P, D, P, N, N, P, P],
         "triplane_bwd_pts": [P, N, P, P, D, P, N, N, P, P],
-        # d, aux0, aux1, scale, points, n, grad, k0, k1, g_table
-        "trilerp_bwd_table": [N, P, P, D, P, N, P, N, N, P],
-        "triplane_bwd_table": [N, P, P, D, P, N, P, N, N, P],
+        # d, aux0, aux1, scale, points, n, grad, k0, k1, g_table, idx (NULL: all points)
+        "trilerp_bwd_table": [N, P, P, D, P, N, P, N, N, P, P],
+        "triplane_bwd_table": [N, P, P, D, P, N, P, N, N, P, P],
         # origins, dirs, z, depth, rgb, samples, table, dim, vox_rows, blocks, block_rows,
         # nblocks, slots, voxel_size, geo and colour weights, both transposed, layers, hidden,
         # features, channels, origin, size, cell, params, lo, hi, loss, g_origins, g_dirs,
@@ -336,18 +336,23 @@ class _Lookup(torch.autograd.Function):
 
 
 def _table_grad(kind: str, table: Tensor, aux0: Tensor, aux1: Tensor, scale: float,
-                points: Tensor, grad: Tensor, split: bool = True) -> Tensor:
+                points: Tensor, grad: Tensor, split: bool = True, idx: Tensor | None = None
+                ) -> Tensor:
     """The gradient of a lookup's table from that of its output ``grad`` (M, D) at ``points``
     (split by channels over the threads unless ``split`` is False: each row's sum runs in point
-    order either way)."""
+    order either way). With ``idx`` (int64, ascending), only the points ``idx`` of ``points``,
+    ``grad`` (and of the per-point ``aux1``, the volume's voxel positions) count: the same bits as
+    passing those rows, without copying them."""
     g_table = torch.zeros_like(table)
-    n, d = points.shape[0], table.shape[1]
+    n, d = (points.shape[0] if idx is None else idx.numel()), table.shape[1]
     if n == 0:
         return g_table
     fn = _fn(f"{kind}_bwd_table", table.dtype)
+    rows = None if idx is None else _ptr(idx)
 
     def call(k0: int, k1: int) -> None:
-        fn(d, _ptr(aux0), _ptr(aux1), scale, _ptr(points), n, _ptr(grad), k0, k1, _ptr(g_table))
+        fn(d, _ptr(aux0), _ptr(aux1), scale, _ptr(points), n, _ptr(grad), k0, k1, _ptr(g_table),
+           rows)
 
     if split:
         _split(d, call, grain=1)
@@ -587,13 +592,10 @@ def render_grads(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, de
     inside = torch.nonzero(out["vpos"] >= 0).squeeze(1)
     coloured = torch.nonzero(out["kept"]).squeeze(1)
     jobs: list[Callable[[], Tensor]] = [
-        lambda: _table_grad("trilerp", tab.embeddings, tab.vox_rows,
-                            out["vpos"].index_select(0, inside), tab.voxel_size,
-                            out["points"].index_select(0, inside),
-                            out["g_emb"].index_select(0, inside), split=False),
+        lambda: _table_grad("trilerp", tab.embeddings, tab.vox_rows, out["vpos"], tab.voxel_size,
+                            out["points"], out["g_emb"], split=False, idx=inside),
         lambda: _table_grad("triplane", tab.features, tab.origin, tab.size, tab.cell,
-                            out["points"].index_select(0, coloured),
-                            out["g_feat"].index_select(0, coloured), split=False)]
+                            out["points"], out["g_feat"], split=False, idx=coloured)]
     # the two scatters side by side, one thread each (splitting a table's channels over threads
     # would have them write to the same cache lines)
     if torch.get_num_threads() > 1:

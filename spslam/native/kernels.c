@@ -67,14 +67,18 @@ DEFINE_DOT(double, d)
 
 
 /* prefetch the table rows of point n + PF_AHEAD (and its voxel's row list PF_AHEAD further):
- * the lookups are latency-bound random reads, and a point's rows are known in advance */
+ * the lookups are latency-bound random reads, and a point's rows are known in advance. With idx,
+ * point n is idx[n] (the scatter of a subset of the points, see trilerp_bwd_table). */
 #define PF_AHEAD 4
 #define RING 8 /* a power of two above PF_AHEAD */
+#define AT(idx, n) ((idx) ? (idx)[n] : (n))
 static inline void prefetch_voxel(const int64_t *vox_rows, const int64_t *vpos, int64_t n,
-                                  int64_t hi, const char *table, int64_t row_bytes) {
-    if (n + 2 * PF_AHEAD < hi) __builtin_prefetch(vox_rows + 8 * vpos[n + 2 * PF_AHEAD]);
+                                  int64_t hi, const char *table, int64_t row_bytes,
+                                  const int64_t *idx) {
+    if (n + 2 * PF_AHEAD < hi)
+        __builtin_prefetch(vox_rows + 8 * vpos[AT(idx, n + 2 * PF_AHEAD)]);
     if (n + PF_AHEAD < hi) {
-        const int64_t *r = vox_rows + 8 * vpos[n + PF_AHEAD];
+        const int64_t *r = vox_rows + 8 * vpos[AT(idx, n + PF_AHEAD)];
         for (int c = 0; c < 8; c++) __builtin_prefetch(table + row_bytes * r[c]);
     }
 }
@@ -151,7 +155,7 @@ void trilerp_fwd_##S(const T *table, int64_t d, const int64_t *vox_rows, const i
         T w[8];                                                                                    \
         trilinear_##S(pts + 3 * n, vs, w, 0);                                                      \
         const int64_t *r = vox_rows + 8 * vpos[n];                                                 \
-        prefetch_voxel(vox_rows, vpos, n, hi, (const char *)table, d * (int64_t)sizeof(T));        \
+        prefetch_voxel(vox_rows, vpos, n, hi, (const char *)table, d * (int64_t)sizeof(T), 0);     \
         T *o = out + d * n;                                                                        \
         for (int64_t k = 0; k < d; k++) o[k] = 0;                                                  \
         for (int c = 0; c < 8; c++) {                                                              \
@@ -171,7 +175,7 @@ void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,    
         T w[8], dw[8][3], acc[3] = {0, 0, 0};                                                      \
         trilinear_##S(pts + 3 * n, vs, w, dw);                                                     \
         const int64_t *r = vox_rows + 8 * vpos[n];                                                 \
-        prefetch_voxel(vox_rows, vpos, n, hi, (const char *)table, d * (int64_t)sizeof(T));        \
+        prefetch_voxel(vox_rows, vpos, n, hi, (const char *)table, d * (int64_t)sizeof(T), 0);     \
         const T *g = grad + d * n;                                                                 \
         for (int c = 0; c < 8; c++) {                                                              \
             const T *t = table + d * r[c];                                                         \
@@ -182,17 +186,19 @@ void trilerp_bwd_pts_##S(const T *table, int64_t d, const int64_t *vox_rows,    
     }                                                                                              \
 }                                                                                                  \
                                                                                                    \
-/* g_table[row_c, k0:k1] += w_c(p_n) grad[n, k0:k1] for every point n in order */                  \
+/* g_table[row_c, k0:k1] += w_c(p_n) grad[n, k0:k1] for every point n in order; with idx (not      \
+ * NULL), for the points n = idx[0..m) of the arrays, in that order */                             \
 VECTOR                                                                                             \
 void trilerp_bwd_table_##S(int64_t d, const int64_t *vox_rows, const int64_t *vpos,                \
                            double voxel_size, const T *pts, int64_t m, const T *restrict grad,     \
-                           int64_t k0, int64_t k1, T *restrict g_table) {                          \
+                           int64_t k0, int64_t k1, T *restrict g_table, const int64_t *idx) {      \
     const T vs = (T)voxel_size;                                                                    \
-    for (int64_t n = 0; n < m; n++) {                                                              \
+    for (int64_t i = 0; i < m; i++) {                                                              \
+        const int64_t n = AT(idx, i);                                                              \
         T w[8];                                                                                    \
         trilinear_##S(pts + 3 * n, vs, w, 0);                                                      \
         const int64_t *r = vox_rows + 8 * vpos[n];                                                 \
-        prefetch_voxel(vox_rows, vpos, n, m, (const char *)g_table, d * (int64_t)sizeof(T));       \
+        prefetch_voxel(vox_rows, vpos, i, m, (const char *)g_table, d * (int64_t)sizeof(T), idx);  \
         const T *g = grad + d * n;                                                                 \
         for (int c = 0; c < 8; c++) {                                                              \
             T *t = g_table + d * r[c];                                                             \
@@ -249,13 +255,15 @@ typedef struct {                                                                
     int ax[6];                                                                                     \
 } corners_##S;                                                                                     \
                                                                                                    \
-/* the corners of point n into ring slot n % RING, their rows prefetched (see PF_AHEAD) */         \
+/* the corners of point n (idx[n] with idx) into ring slot n % RING, their rows prefetched (see    \
+ * PF_AHEAD) */                                                                                    \
 static inline void plane_stage_##S(corners_##S *ring, int64_t n, int64_t hi, const T *pts,         \
                                    T ce, const int64_t *origin, const int64_t *size,               \
-                                   const char *table, int64_t row_bytes, int grads) {              \
+                                   const char *table, int64_t row_bytes, int grads,                \
+                                   const int64_t *idx) {                                           \
     if (n >= hi) return;                                                                           \
     corners_##S *c = ring + n % RING;                                                              \
-    plane_corners_##S(pts + 3 * n, ce, origin, size, c->rows, c->w, grads ? c->dw : 0,             \
+    plane_corners_##S(pts + 3 * AT(idx, n), ce, origin, size, c->rows, c->w, grads ? c->dw : 0,    \
                       c->ax);                                                                      \
     for (int k = 0; k < 12; k++)                                                                   \
         if (c->rows[k] >= 0) __builtin_prefetch(table + row_bytes * c->rows[k]);                   \
@@ -268,10 +276,10 @@ void triplane_fwd_##S(const T *feat, int64_t d, const int64_t *origin, const int
     corners_##S ring[RING];                                                                        \
     const int64_t rb = d * (int64_t)sizeof(T);                                                     \
     for (int64_t n = lo; n < lo + PF_AHEAD; n++)                                                   \
-        plane_stage_##S(ring, n, hi, pts, ce, origin, size, (const char *)feat, rb, 0);            \
+        plane_stage_##S(ring, n, hi, pts, ce, origin, size, (const char *)feat, rb, 0, 0);         \
     for (int64_t n = lo; n < hi; n++) {                                                            \
         plane_stage_##S(ring, n + PF_AHEAD, hi, pts, ce, origin, size, (const char *)feat, rb,     \
-                        0);                                                                        \
+                        0, 0);                                                                     \
         const corners_##S *c = ring + n % RING;                                                    \
         T *o = out + d * n;                                                                        \
         for (int64_t k = 0; k < d; k++) o[k] = 0;                                                  \
@@ -292,10 +300,10 @@ void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,      
     corners_##S ring[RING];                                                                        \
     const int64_t rb = d * (int64_t)sizeof(T);                                                     \
     for (int64_t n = lo; n < lo + PF_AHEAD; n++)                                                   \
-        plane_stage_##S(ring, n, hi, pts, ce, origin, size, (const char *)feat, rb, 1);            \
+        plane_stage_##S(ring, n, hi, pts, ce, origin, size, (const char *)feat, rb, 1, 0);         \
     for (int64_t n = lo; n < hi; n++) {                                                            \
         plane_stage_##S(ring, n + PF_AHEAD, hi, pts, ce, origin, size, (const char *)feat, rb,     \
-                        1);                                                                        \
+                        1, 0);                                                                     \
         const corners_##S *c = ring + n % RING;                                                    \
         const T *g = grad + d * n;                                                                 \
         T acc[3] = {0, 0, 0};                                                                      \
@@ -312,17 +320,17 @@ void triplane_bwd_pts_##S(const T *feat, int64_t d, const int64_t *origin,      
 VECTOR                                                                                             \
 void triplane_bwd_table_##S(int64_t d, const int64_t *origin, const int64_t *size,                 \
                            double cell, const T *pts, int64_t m, const T *restrict grad,           \
-                           int64_t k0, int64_t k1, T *restrict g_feat) {                           \
+                           int64_t k0, int64_t k1, T *restrict g_feat, const int64_t *idx) {       \
     const T ce = (T)cell;                                                                          \
     corners_##S ring[RING];                                                                        \
     const int64_t rb = d * (int64_t)sizeof(T);                                                     \
-    for (int64_t n = 0; n < PF_AHEAD; n++)                                                         \
-        plane_stage_##S(ring, n, m, pts, ce, origin, size, (const char *)g_feat, rb, 0);           \
-    for (int64_t n = 0; n < m; n++) {                                                              \
-        plane_stage_##S(ring, n + PF_AHEAD, m, pts, ce, origin, size, (const char *)g_feat,        \
-                        rb, 0);                                                                    \
-        const corners_##S *c = ring + n % RING;                                                    \
-        const T *g = grad + d * n;                                                                 \
+    for (int64_t i = 0; i < PF_AHEAD; i++)                                                         \
+        plane_stage_##S(ring, i, m, pts, ce, origin, size, (const char *)g_feat, rb, 0, idx);      \
+    for (int64_t i = 0; i < m; i++) {                                                              \
+        plane_stage_##S(ring, i + PF_AHEAD, m, pts, ce, origin, size, (const char *)g_feat, rb,    \
+                        0, idx);                                                                   \
+        const corners_##S *c = ring + i % RING;                                                    \
+        const T *g = grad + d * AT(idx, i);                                                        \
         for (int q = 0; q < 12; q++) {                                                             \
             if (c->rows[q] < 0) continue;                                                          \
             T *t = g_feat + d * c->rows[q];                                                        \

@@ -269,6 +269,39 @@ def test_the_lookups_vector_clones_give_the_baseline_builds_bits(tmp_path, monke
         assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_table_gradients_of_a_subset_by_index_equal_those_of_the_copied_rows(dtype):
+    """Mapping's scatters read the points they need through an index list (no copy of the
+    rows): the same bits as the scatter of the copied rows, for both tables."""
+    vol, tp = _volume(dtype), _triplane(dtype)
+    g = torch.Generator().manual_seed(7)
+    p = _points(4000, dtype)
+    vox = vol._voxel_index()
+    pos = vox.find_points(p, vol.voxel_size)
+    grad = torch.randn(p.shape[0], vol.embed_dim, generator=g, dtype=dtype)
+    idx = torch.nonzero(pos >= 0).squeeze(1)
+    assert 0 < idx.numel() < p.shape[0]
+    want = native._table_grad("trilerp", vol.embeddings.detach(), vox.rows, pos[idx],
+                              vol.voxel_size, p[idx].contiguous(), grad[idx].contiguous(),
+                              split=False)
+    got = native._table_grad("trilerp", vol.embeddings.detach(), vox.rows, pos, vol.voxel_size,
+                             p, grad, split=False, idx=idx)
+    assert torch.equal(got, want) and want.abs().sum() > 0
+    q = (torch.rand(3000, 3, generator=g, dtype=dtype) * 0.5
+         + torch.tensor([-0.25, -0.05, 0.25], dtype=dtype))
+    gq = torch.randn(q.shape[0], tp.feat_dim, generator=g, dtype=dtype)
+    sel = torch.nonzero(torch.rand(q.shape[0], generator=g) < 0.3).squeeze(1)
+    feats = tp.features.detach()
+    want = native._table_grad("triplane", feats, tp.origin, tp.size, tp.cell,
+                              q[sel].contiguous(), gq[sel].contiguous(), split=False)
+    got = native._table_grad("triplane", feats, tp.origin, tp.size, tp.cell, q, gq, split=False,
+                             idx=sel)
+    assert torch.equal(got, want) and want.abs().sum() > 0
+    empty = sel[:0]
+    assert not native._table_grad("triplane", feats, tp.origin, tp.size, tp.cell, q, gq,
+                                  idx=empty).any()
+
+
 @pytest.mark.parametrize("radius", [0, 1, 3])
 def test_dilate_missing_equals_the_torch_dilation_minus_the_existing_keys(radius):
     g = torch.Generator().manual_seed(radius)
