@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .config import LossConfig
 
-__all__ = ["rgb_loss", "depth_loss", "sdf_loss", "free_space_loss", "total_loss"]
+__all__ = ["rgb_loss", "depth_loss", "sdf_loss", "free_space_loss", "total_loss", "ray_losses"]
 
 
 def _check_rays(tsdf: Tensor, z: Tensor, depth: Tensor) -> None:
@@ -29,9 +29,13 @@ def _check_rays(tsdf: Tensor, z: Tensor, depth: Tensor) -> None:
                          f"{tuple(z.shape)}, {tuple(depth.shape)}")
 
 
-def _per_ray_mean(err: Tensor, mask: Tensor) -> Tensor:
+def _per_ray(err: Tensor, mask: Tensor) -> Tensor:
     m = mask.to(err.dtype)
-    per_ray = (err * m).sum(dim=1) / m.sum(dim=1).clamp_min(1)
+    return (err * m).sum(dim=1) / m.sum(dim=1).clamp_min(1)
+
+
+def _per_ray_mean(err: Tensor, mask: Tensor) -> Tensor:
+    per_ray = _per_ray(err, mask)
     return per_ray.mean() if per_ray.numel() else err.new_zeros(())
 
 
@@ -89,3 +93,19 @@ def total_loss(render_out: dict[str, Tensor], rgb_gt: Tensor, depth_gt: Tensor,
              + cfg.free_space * terms["fs"])
     return total, terms
 
+
+
+def ray_losses(render_out: dict[str, Tensor], rgb_gt: Tensor, depth_gt: Tensor, cfg: LossConfig,
+               truncation: float) -> Tensor:
+    """Each ray's share of :func:`total_loss` (N,): its weighted colour (mean over the three
+    channels), depth, SDF and free-space terms; their mean over the rays is the total loss (to
+    float rounding)."""
+    tsdf, z = render_out["tsdf"], render_out["z"]
+    _check_rays(tsdf, z, depth_gt)
+    d = depth_gt.to(tsdf)[:, None]
+    z = z.to(tsdf)
+    rgb = ((render_out["rgb"] - rgb_gt.to(render_out["rgb"])) ** 2).mean(dim=1)
+    dep = (render_out["depth"] - depth_gt.to(render_out["depth"])) ** 2
+    sdf = _per_ray((tsdf * truncation - (d - z)) ** 2, (z - d).abs() < truncation)
+    fs = _per_ray((tsdf - 1) ** 2, z < d - truncation)
+    return cfg.rgb * rgb + cfg.depth * dep + cfg.sdf * sdf + cfg.free_space * fs

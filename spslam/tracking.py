@@ -25,7 +25,7 @@ from torch import Tensor
 from spslam import native
 from spslam.config import Config
 from spslam.geometry import matrix_to_pose7, pixel_rays, pose7_to_matrix
-from spslam.losses import total_loss
+from spslam.losses import ray_losses, total_loss
 from spslam.raygroups import grouped_backward
 from spslam.render import ray_samples, render_rays
 from spslam.timing import NULL_TIMERS, Timers
@@ -117,6 +117,43 @@ def frame_loss(field, uv: Tensor, pose: Tensor, K: Tensor, rgb: Tensor, depth: T
     return loss
 
 
+def inlier_rays(field, tables: native.RenderTables | None, uv: Tensor, pose: Tensor, K: Tensor,
+                rgb: Tensor, depth: Tensor, z: Tensor, cfg: Config) -> Tensor | None:
+    """(N,) bool: the rays ``uv`` (samples ``z``) whose loss from ``pose`` is at most
+    ``tracking.outlier_ratio`` times the median ray loss (the fused renderer's per-ray losses
+    with ``tables``, else the torch code's); None when that would keep fewer than half of them or
+    a loss is not finite (all are kept then)."""
+    u, v = uv[:, 0], uv[:, 1]
+    with torch.no_grad():
+        origins, dirs = pixel_rays(uv.to(pose.dtype), K, pose.detach())
+        d_gt, c_gt = depth[v, u], rgb[v, u]
+        if tables is not None:
+            lw = cfg.loss
+            per_ray = native.ray_losses(tables, origins, dirs, z, d_gt, c_gt,
+                                        cfg.volume.truncation, cfg.render.color_min_weight,
+                                        (lw.rgb, lw.depth, lw.sdf, lw.free_space))
+        else:
+            out = render_rays(field, origins, dirs, d_gt, cfg, z=z)
+            per_ray = ray_losses(out, c_gt, d_gt, cfg.loss, cfg.volume.truncation)
+    if per_ray.numel() == 0 or not bool(torch.isfinite(per_ray).all()):
+        return None
+    keep = per_ray <= cfg.tracking.outlier_ratio * per_ray.median()
+    return keep if 2 * int(keep.sum()) >= keep.numel() else None
+
+
+def _inliers(it: int, field, tables: native.RenderTables | None, uv: Tensor, pose: Tensor,
+             K: Tensor, rgb: Tensor, depth: Tensor, z: Tensor, cfg: Config
+             ) -> tuple[Tensor, Tensor]:
+    """Iteration ``it``'s rays: ``uv`` and ``z`` of the :func:`inlier_rays` where
+    ``tracking.outlier_ratio`` is on and the rays are new (the first iteration, or every one with
+    ``tracking.resample``), else all of them."""
+    tc = cfg.tracking
+    if tc.outlier_ratio <= 0 or (it > 0 and not tc.resample):
+        return uv, z
+    keep = inlier_rays(field, tables, uv, pose, K, rgb, depth, z, cfg)
+    return (uv, z) if keep is None else (uv[keep], z[keep])
+
+
 def _fused_step(tables: native.RenderTables, uv: Tensor, trans: Tensor, quat: Tensor, K: Tensor,
                 rgb: Tensor, depth: Tensor, z: Tensor, cfg: Config, timers: Timers,
                 backward: bool) -> Tensor:
@@ -205,6 +242,7 @@ def track_frame(field, rgb: Tensor, depth: Tensor, K: Tensor, init: Tensor, cfg:
             if tc.resample and it > 0:
                 uv = draw()
             z = ray_samples(depth[uv[:, 1], uv[:, 0]], cfg, gen)
+            uv, z = _inliers(it, field, tables, uv, init, K, rgb, depth, z, cfg)
 
             def loss_fn(lo: int, hi: int, uv: Tensor = uv, z: Tensor = z) -> Tensor:
                 return frame_loss(field, uv[lo:hi], torch.cat([trans, quat]), K, rgb, depth, cfg,

@@ -556,6 +556,19 @@ def render_loss(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, dep
     return loss
 
 
+def ray_losses(tab: RenderTables, origins: Tensor, dirs: Tensor, z: Tensor, depth: Tensor,
+               rgb: Tensor, truncation: float, color_min_weight: float,
+               weights: tuple[float, float, float, float]) -> Tensor:
+    """Each ray's loss (N,) of :func:`render_loss` (whose mean it is), forward only:
+    :func:`spslam.losses.ray_losses` to float rounding."""
+    n = origins.shape[0]
+    if n == 0:
+        return origins.new_zeros(0)
+    params = (float(truncation), float(color_min_weight), *map(float, weights))
+    out = _render(tab, origins, dirs, z, depth, rgb, params, False)
+    return out["loss"] * n
+
+
 @dataclass
 class FieldGrads:
     """What :func:`render_grads` returns: the mean loss and its gradients."""

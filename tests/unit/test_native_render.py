@@ -13,7 +13,7 @@ from spslam import native
 from spslam.config import Config, DecoderConfig, RenderConfig
 from spslam.field import SceneField
 from spslam.geometry import pixel_rays
-from spslam.losses import total_loss
+from spslam.losses import ray_losses, total_loss
 from spslam.mapping import JointOptimisation
 from spslam.render import ray_samples, render_rays
 from spslam.selection import select_frames
@@ -233,6 +233,60 @@ def test_tracking_with_and_without_the_fused_renderer(slammed, monkeypatch):
     assert len(out[True].losses) == 5
     assert out[True].losses == pytest.approx(out[False].losses, rel=1e-5)
     assert torch.allclose(out[True].pose, out[False].pose, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ray_losses_are_each_rays_share_of_the_loss_in_both_codes(dtype):
+    field = _field(dtype)
+    cfg = field.cfg
+    uv, pose, depth, rgb = _rays(dtype=dtype)
+    z = ray_samples(depth, cfg, torch.Generator().manual_seed(1))
+    origins, dirs = pixel_rays(uv.to(dtype), K.to(dtype), pose)
+    lw = cfg.loss
+    with frozen(field), torch.no_grad():
+        out = render_rays(field, origins, dirs, depth, cfg, z=z)
+        want = ray_losses(out, rgb, depth, cfg.loss, cfg.volume.truncation)
+        total = total_loss(out, rgb, depth, cfg.loss, cfg.volume.truncation)[0]
+        tab = field.render_tables()
+        got = native.ray_losses(tab, origins, dirs, z, depth, rgb, cfg.volume.truncation,
+                                cfg.render.color_min_weight,
+                                (lw.rgb, lw.depth, lw.sdf, lw.free_space))
+    tol = 1e-10 if dtype == torch.float64 else 1e-4
+    assert want.shape == (uv.shape[0],) and (want > 0).all()
+    assert torch.isclose(want.mean(), total, rtol=tol)
+    assert torch.allclose(got, want, rtol=tol, atol=tol * float(want.max()))
+    assert float(want.max()) > 2 * float(want.min())  # per ray, not one value repeated
+
+
+def test_tracking_leaves_out_the_outlier_rays_in_both_codes(slammed, monkeypatch):
+    """With tracking.outlier_ratio the rays far above the median loss at the start are dropped
+    before the first step, the same ones with and without the fused renderer; 0 keeps all."""
+    drawn: dict = {}
+    real = native.render_loss
+
+    def spy(tab, origins, *a, **k):
+        drawn.setdefault("n", []).append(origins.shape[0])
+        return real(tab, origins, *a, **k)
+
+    monkeypatch.setattr(native, "render_loss", spy)
+    out = {}
+    for fused, ratio in ((True, 0), (True, 1.5), (False, 1.5)):
+        cfg, K6, slam = _setup(slammed, [f"render.fused={str(fused).lower()}",
+                                         f"tracking.outlier_ratio={ratio}"])
+        colour, depth = stored_frame(slam, slam.num_frames - 1)
+        init = slam.poses[slam.num_frames - 1].clone()
+        init[:3] += torch.tensor([0.01, -0.01, 0.0], dtype=init.dtype)
+        drawn.clear()
+        out[(fused, ratio)] = track_frame(slam.field, colour, depth, K6, init, cfg,
+                                          torch.Generator().manual_seed(3), iters=4)
+        if fused:
+            out[(fused, ratio, "rays")] = drawn["n"]
+    all_rays = out[(True, 0, "rays")]
+    kept = out[(True, 1.5, "rays")]
+    assert len(set(all_rays)) == 1 and len(set(kept)) == 1  # the same rays every iteration
+    assert all_rays[0] // 2 <= kept[0] < all_rays[0]
+    assert out[(False, 1.5)].losses == pytest.approx(out[(True, 1.5)].losses, rel=1e-4)
+    assert out[(True, 1.5)].losses[0] < out[(True, 0)].losses[0]
 
 
 def _mapping_grads(slammed, fused: bool, extra=()):
