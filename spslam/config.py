@@ -247,11 +247,12 @@ class TrackingConfig(Checked):
     median of the last 3 tracked frames' losses (a sudden rise). 0: off. Measured with 2
     (README, "Defaults, measured"): it spares the generated scenes 19-43 % of their tracking
     iterations at no cost in accuracy, but TUM fr1/rpy lost its four re-tracks and 1 cm."""
-    outlier_ratio: NonNeg = 0.0
+    outlier_ratio: NonNeg = 10.0
     """Leave out of a frame's tracking the rays whose loss at the starting pose is above this
     multiple of the median ray loss (the same rays in every iteration, so the losses whose
     lowest picks the pose stay comparable): content the map has not fitted yet, which renders
-    centimetres off, no longer pulls the pose. 0: off (the paper). Not in the paper."""
+    centimetres off, no longer pulls the pose. 0: off (the paper). Not in the paper; measured
+    (README, "Defaults, measured")."""
 
 
 @dataclass(frozen=True)

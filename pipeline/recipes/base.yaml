@@ -48,6 +48,7 @@ tracking:
   odometry_trust_deg: 0.15
   weak_geometry: 0.01      # damp steps along directions no surface faces (the paper: 0, off)
   weak_geometry_odometry: true  # and start those frames from RGB-D odometry
+  outlier_ratio: 10.0      # leave out rays above 10x the median ray loss at the start (the paper: 0, off)
 pixeldb:
   per_frame: 15000
 mapping:
