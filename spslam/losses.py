@@ -34,11 +34,6 @@ def _per_ray(err: Tensor, mask: Tensor) -> Tensor:
     return (err * m).sum(dim=1) / m.sum(dim=1).clamp_min(1)
 
 
-def _per_ray_mean(err: Tensor, mask: Tensor) -> Tensor:
-    per_ray = _per_ray(err, mask)
-    return per_ray.mean() if per_ray.numel() else err.new_zeros(())
-
-
 def rgb_loss(rgb: Tensor, rgb_gt: Tensor) -> Tensor:
     """Mean squared error of rendered (N, 3) vs observed (N, 3) colours."""
     if rgb.shape != rgb_gt.shape or rgb.ndim != 2:
@@ -55,20 +50,30 @@ def depth_loss(depth: Tensor, depth_gt: Tensor) -> Tensor:
     return ((depth - depth_gt.to(depth)) ** 2).mean() if depth.numel() else depth.new_zeros(())
 
 
-def sdf_loss(tsdf: Tensor, z: Tensor, depth: Tensor, tr: float) -> Tensor:
-    """Near-surface SDF loss: samples with |z - D| < tr, per-ray mean of (t tr - (D - z))^2."""
+def _sdf_per_ray(tsdf: Tensor, z: Tensor, depth: Tensor, tr: float) -> Tensor:
     _check_rays(tsdf, z, depth)
     d = depth.to(tsdf)[:, None]
     z = z.to(tsdf)
-    mask = (z - d).abs() < tr
-    return _per_ray_mean((tsdf * tr - (d - z)) ** 2, mask)
+    return _per_ray((tsdf * tr - (d - z)) ** 2, (z - d).abs() < tr)
+
+
+def _fs_per_ray(tsdf: Tensor, z: Tensor, depth: Tensor, tr: float) -> Tensor:
+    _check_rays(tsdf, z, depth)
+    return _per_ray((tsdf - 1) ** 2, z.to(tsdf) < depth.to(tsdf)[:, None] - tr)
+
+
+def _mean(per_ray: Tensor) -> Tensor:
+    return per_ray.mean() if per_ray.numel() else per_ray.new_zeros(())
+
+
+def sdf_loss(tsdf: Tensor, z: Tensor, depth: Tensor, tr: float) -> Tensor:
+    """Near-surface SDF loss: samples with |z - D| < tr, per-ray mean of (t tr - (D - z))^2."""
+    return _mean(_sdf_per_ray(tsdf, z, depth, tr))
 
 
 def free_space_loss(tsdf: Tensor, z: Tensor, depth: Tensor, tr: float) -> Tensor:
     """Free-space loss: samples with z < D - tr, per-ray mean of (t - 1)^2."""
-    _check_rays(tsdf, z, depth)
-    mask = z.to(tsdf) < depth.to(tsdf)[:, None] - tr
-    return _per_ray_mean((tsdf - 1) ** 2, mask)
+    return _mean(_fs_per_ray(tsdf, z, depth, tr))
 
 
 def total_loss(render_out: dict[str, Tensor], rgb_gt: Tensor, depth_gt: Tensor,
@@ -94,18 +99,14 @@ def total_loss(render_out: dict[str, Tensor], rgb_gt: Tensor, depth_gt: Tensor,
     return total, terms
 
 
-
 def ray_losses(render_out: dict[str, Tensor], rgb_gt: Tensor, depth_gt: Tensor, cfg: LossConfig,
                truncation: float) -> Tensor:
     """Each ray's share of :func:`total_loss` (N,): its weighted colour (mean over the three
     channels), depth, SDF and free-space terms; their mean over the rays is the total loss (to
     float rounding)."""
     tsdf, z = render_out["tsdf"], render_out["z"]
-    _check_rays(tsdf, z, depth_gt)
-    d = depth_gt.to(tsdf)[:, None]
-    z = z.to(tsdf)
     rgb = ((render_out["rgb"] - rgb_gt.to(render_out["rgb"])) ** 2).mean(dim=1)
     dep = (render_out["depth"] - depth_gt.to(render_out["depth"])) ** 2
-    sdf = _per_ray((tsdf * truncation - (d - z)) ** 2, (z - d).abs() < truncation)
-    fs = _per_ray((tsdf - 1) ** 2, z < d - truncation)
+    sdf = _sdf_per_ray(tsdf, z, depth_gt, truncation)
+    fs = _fs_per_ray(tsdf, z, depth_gt, truncation)
     return cfg.rgb * rgb + cfg.depth * dep + cfg.sdf * sdf + cfg.free_space * fs
