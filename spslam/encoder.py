@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 import torch
 from torch import Tensor, nn
 
-from .geometry import depth_to_camera_points, normals_from_depth, pose_to_rt
+from .geometry import depth_to_camera_points, points_with_normals, pose_to_rt
 from .hashing import sha256_file
 from .volume import CORNER_OFFSETS, pack_coords, point_voxels
 
@@ -108,14 +108,12 @@ def frame_points(depth: Tensor, K: Tensor, T: Tensor, min_depth: float, max_dept
     s = max(int(pixel_stride), 1)
     if normal_radius_px % s == 0:  # the differences' neighbours are strided pixels themselves
         pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth, stride=s)
-        nrm = normals_from_depth(pts, normal_radius_px // s, valid)
+        pts, nrm = points_with_normals(pts, normal_radius_px // s, valid)
     else:
         pts, valid = depth_to_camera_points(depth, K.to(dev), min_depth, max_depth)
-        nrm = normals_from_depth(pts, normal_radius_px, valid, stride=s)
-        pts, valid = pts[::s, ::s], valid[::s, ::s]
-    keep = valid & (nrm.abs().sum(-1) > 0)
+        pts, nrm = points_with_normals(pts, normal_radius_px, valid, stride=s)
     R, t = pose_to_rt(T.to(dev, torch.float32))
-    return pts[keep] @ R.transpose(0, 1) + t, nrm[keep] @ R.transpose(0, 1)
+    return pts @ R.transpose(0, 1) + t, nrm @ R.transpose(0, 1)
 
 
 def corner_pairs(points: Tensor, normals: Tensor, voxel_size: float

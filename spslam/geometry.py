@@ -32,6 +32,7 @@ __all__ = [
     "backproject",
     "pixel_rays",
     "normals_from_depth",
+    "points_with_normals",
 ]
 
 
@@ -243,6 +244,53 @@ def normals_from_depth(points: Tensor, radius: int = 1, valid: Tensor | None = N
     Returns:
         (ceil(H / stride), ceil(W / stride), 3) unit normals, zeros where invalid.
     """
+    parts = _normal_parts(points, radius, valid, stride)
+    H, W, _ = points.shape
+    out = points.new_zeros((H + stride - 1) // stride, (W + stride - 1) // stride, 3)
+    if parts is None:
+        return out
+    c, n, norm, ok, (i0, j0) = parts
+    n = _oriented(c, n / norm.clamp_min(1e-12), camera_center)
+    out[i0:i0 + n.shape[0], j0:j0 + n.shape[1]] = torch.where(ok[..., None], n,
+                                                             torch.zeros_like(n))
+    return out
+
+
+def points_with_normals(points: Tensor, radius: int = 1, valid: Tensor | None = None,
+                        camera_center: Tensor | None = None, stride: int = 1
+                        ) -> tuple[Tensor, Tensor]:
+    """The points of a point image that have a normal, and their unit normals, in row-major
+    order: ``points[::stride, ::stride][keep]`` and ``normals_from_depth(...)[keep]`` with ``keep``
+    the pixels of non-zero normal, bit for bit, without the image of normals (the division and
+    orientation run on the kept pixels only). Arguments as :func:`normals_from_depth`.
+
+    Returns:
+        points (N, 3), normals (N, 3).
+    """
+    parts = _normal_parts(points, radius, valid, stride)
+    if parts is None:
+        empty = points.new_zeros(0, 3)
+        return empty, empty.clone()
+    c, n, norm, ok, _ = parts
+    sel = ok.nonzero(as_tuple=True)
+    c = c[sel]
+    return c, _oriented(c, n[sel] / norm[sel].clamp_min(1e-12), camera_center)
+
+
+def _oriented(c: Tensor, n: Tensor, camera_center: Tensor | None) -> Tensor:
+    """Unit normals ``n`` at points ``c`` flipped to point towards the camera centre."""
+    centre = torch.zeros(3, dtype=c.dtype, device=c.device) if camera_center is None \
+        else camera_center.to(c)
+    flip = ((centre - c) * n).sum(-1, keepdim=True) < 0
+    return torch.where(flip, -n, n)
+
+
+def _normal_parts(points: Tensor, radius: int, valid: Tensor | None, stride: int
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor, tuple[int, int]] | None:
+    """The finite differences of :func:`normals_from_depth` on the interior pixels of the strided
+    grid: their points, the unnormalised normals (cross products), their norms (..., 1), the
+    valid-normal mask and the grid position of the first interior pixel; None when no pixel is
+    interior."""
     if not isinstance(points, Tensor) or points.ndim != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape (H, W, 3), "
                          f"got {getattr(points, 'shape', points)}")
@@ -256,11 +304,10 @@ def normals_from_depth(points: Tensor, radius: int = 1, valid: Tensor | None = N
     elif valid.shape != (H, W):
         raise ValueError(f"valid must have shape {(H, W)}, got {tuple(valid.shape)}")
     r, s = radius, stride
-    out = points.new_zeros((H + s - 1) // s, (W + s - 1) // s, 3)
     # the interior pixels of the strided grid: rows v0, v0 + s, ... < H - r (likewise columns)
     v0, u0 = -(-r // s) * s, -(-r // s) * s
     if v0 >= H - r or u0 >= W - r:
-        return out
+        return None
     rows, cols = slice(v0, H - r, s), slice(u0, W - r, s)
 
     def at(img: Tensor, dv: int, du: int) -> Tensor:
@@ -273,12 +320,4 @@ def normals_from_depth(points: Tensor, radius: int = 1, valid: Tensor | None = N
     norm = n.norm(dim=-1, keepdim=True)
     ok = (valid[rows, cols] & at(valid, 0, r) & at(valid, 0, -r) & at(valid, r, 0)
           & at(valid, -r, 0) & (norm[..., 0] > 1e-12))
-    n = n / norm.clamp_min(1e-12)
-    centre = torch.zeros(3, dtype=points.dtype, device=points.device) if camera_center is None \
-        else camera_center.to(points)
-    flip = ((centre - c) * n).sum(-1, keepdim=True) < 0
-    n = torch.where(flip, -n, n)
-    i0, j0 = v0 // s, u0 // s
-    out[i0:i0 + n.shape[0], j0:j0 + n.shape[1]] = torch.where(ok[..., None], n,
-                                                             torch.zeros_like(n))
-    return out
+    return c, n, norm, ok, (v0 // s, u0 // s)

@@ -10,6 +10,7 @@ from spslam.geometry import (
     matrix_to_pose7,
     normals_from_depth,
     pixel_rays,
+    points_with_normals,
     pose7_to_matrix,
     pose_to_rt,
     quat_to_rotmat,
@@ -201,6 +202,25 @@ def test_normals_strided_equal_full_resolution_subsampled(stride, radius, shape)
     assert (strided.abs().sum(-1) > 0).any() or min(shape) <= 2 * radius + 1
     with pytest.raises(ValueError):
         normals_from_depth(pts, radius, valid, stride=0)
+
+@pytest.mark.parametrize("stride,radius,centre", [
+    (1, 1, None), (2, 2, None), (3, 1, (0.2, -0.1, 3.0)), (2, 3, (0.0, 0.0, 5.0))])
+def test_points_with_normals_equal_masked_normal_image(stride, radius, centre):
+    g = torch.Generator().manual_seed(stride * 7 + radius)
+    depth = 1.0 + torch.rand(37, 50, generator=g)
+    depth[torch.rand(37, 50, generator=g) < 0.15] = 0.0
+    pts, valid = depth_to_camera_points(depth, K)
+    c = None if centre is None else torch.tensor(centre)
+    nrm = normals_from_depth(pts, radius, valid, camera_center=c, stride=stride)
+    keep = nrm.abs().sum(-1) > 0
+    p, n = points_with_normals(pts, radius, valid, camera_center=c, stride=stride)
+    assert keep.sum() > 50 and keep.sum() < keep.numel()
+    assert torch.equal(p, pts[::stride, ::stride][keep]) and torch.equal(n, nrm[keep])
+    p, n = points_with_normals(torch.ones(2, 2, 3), radius)  # smaller than the stencil
+    assert p.shape == (0, 3) and n.shape == (0, 3)
+    with pytest.raises(ValueError):
+        points_with_normals(pts, radius, valid, stride=0)
+
 
 @pytest.mark.parametrize("stride", [1, 2, 3])
 def test_strided_points_equal_full_resolution_subsampled(stride):
