@@ -9,8 +9,10 @@ Conventions:
   2**20 (:func:`spslam.keys.pack_coords`): about +-42 km at 4 cm voxels, no scene bounds to
   configure. Sorting keys sorts corners lexicographically by (i, j, k).
 - **Rows are append-only.** Corner storage (``keys``, ``embeddings``, ``weights``) grows by
-  appending; a row keeps its index forever. Growth replaces the ``embeddings`` parameter with a
-  longer one, so an optimiser must be rebuilt or have its state padded with zero rows. A sorted
+  appending; a row keeps its index forever. The arrays are prefix views of backing tensors with
+  spare rows (:mod:`spslam.rowstore`), so an append copies the new rows only. Growth replaces the
+  ``embeddings`` parameter with a longer one (a longer view), so an optimiser must be rebuilt or
+  have its state padded with zero rows. A sorted
   copy of the keys (``torch.searchsorted``) is the lookup index.
 - **Allocation** happens only near observed surfaces: the corners that points encode into
   (:meth:`SparseVolume.fuse`) plus a dilation of them by a few voxels (:func:`dilate_keys`,
@@ -40,6 +42,7 @@ from torch import Tensor, nn
 from . import native
 from .gather import weighted_gather
 from .keys import COORD_LIMIT, CORNER_OFFSETS, pack_coords, search_keys, unpack_keys
+from .rowstore import append_rows, compact
 from .voxel_index import VoxelIndex, complete_voxels
 
 __all__ = ["CORNER_OFFSETS", "pack_coords", "unpack_keys", "dilate_keys", "point_voxels",
@@ -131,6 +134,8 @@ class SparseVolume(nn.Module):
         self.register_buffer("_sorted_rows", self.keys.clone(), persistent=False)
         self._vox: VoxelIndex | None = None  # the complete voxels, see _voxel_index
         self._pending: list[Tensor] = []  # keys appended since the voxel table was last updated
+        # the backing tensors of the row arrays (spslam.rowstore): appends write their spare rows
+        self._stores: dict[str, Tensor] = {}
 
     # ----------------------------------------------------------------- lookup
     @property
@@ -150,7 +155,17 @@ class SparseVolume(nn.Module):
 
     def _apply(self, fn, recurse=True):
         self._vox = None  # rebuilt on the new device
+        self._stores = {}  # the row arrays may be new tensors: the next growth makes new stores
         return super()._apply(fn, recurse)
+
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        """The row arrays saved as their rows only (they are views into larger backing tensors,
+        whose spare rows ``torch.save`` would otherwise write too)."""
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        if not keep_vars:
+            for name in self._stores:
+                if prefix + name in destination:
+                    destination[prefix + name] = compact(destination[prefix + name])
 
     def _reindex(self) -> None:
         # rows are append-only, so the voxel index stays valid: _voxel_index extends it
@@ -164,14 +179,18 @@ class SparseVolume(nn.Module):
         merged = None
         if self._sorted_keys.numel() == n_old:  # the index is current: merge the new keys in
             merged = native.merge_sorted(self._sorted_keys, self._sorted_rows, keys.long(), n_old)
-        emb = self.embeddings.detach()
-        self.embeddings = nn.Parameter(torch.cat([emb, codes.to(emb)], dim=0),
+        weights = weights.to(self.weights)
+        grown = {}
+        for name, rows in (("embeddings", codes), ("prior", codes), ("keys", keys.long()),
+                           ("weights", weights),
+                           ("banded", self.banded.new_zeros(keys.numel())),
+                           ("settled", weights > 0)):
+            self._stores[name], grown[name] = append_rows(self._stores.get(name),
+                                                          getattr(self, name), rows)
+        self.embeddings = nn.Parameter(grown.pop("embeddings"),
                                        requires_grad=self.embeddings.requires_grad)
-        self.prior = torch.cat([self.prior, codes.to(self.prior)], dim=0)
-        self.keys = torch.cat([self.keys, keys.long()])
-        self.weights = torch.cat([self.weights, weights.to(self.weights)])
-        self.banded = torch.cat([self.banded, self.banded.new_zeros(keys.numel())])
-        self.settled = torch.cat([self.settled, weights.to(self.weights) > 0])
+        for name, t in grown.items():
+            setattr(self, name, t)
         self._pending.append(keys.long())
         if merged is None:
             self._reindex()
@@ -451,7 +470,7 @@ class SparseVolume(nn.Module):
         self.marks = (torch.zeros(0, dtype=torch.int64, device=self.keys.device) if marks is None
                       else marks.to(self.keys.device, torch.int64).clone())
         self._reindex()
-        self._vox, self._pending = None, []
+        self._vox, self._pending, self._stores = None, [], {}
         for key in state_dict:
             if key.startswith(prefix) and key[len(prefix) :] not in names + ("prior", "settled",
                                                                              "marks"):

@@ -3,7 +3,8 @@
 
 A voxel is complete when its 8 corners are allocated; queries inside it are valid. Voxels are
 stored in the order they became complete (append-only, like the volume's corner rows): their key
-(that of their lowest corner) and the rows of their 8 corners.
+(that of their lowest corner) and the rows of their 8 corners, in arrays with spare rows
+(:mod:`spslam.rowstore`).
 
 **Lookup.** Space is cut into blocks of ``BLOCK**3`` voxels. A sorted array of the blocks that
 hold a complete voxel is searched (a few thousand blocks instead of hundreds of thousands of
@@ -19,6 +20,7 @@ from torch import Tensor
 
 from . import native
 from .keys import CORNER_OFFSETS, pack_coords, search_keys, unpack_keys
+from .rowstore import append_rows
 
 __all__ = ["BLOCK", "VoxelIndex", "complete_voxels"]
 
@@ -52,6 +54,7 @@ class VoxelIndex:
         self._sorted_block_rows = self._block_keys.clone()
         self._slots = torch.zeros(0, dtype=torch.int32, device=self.device)  # (B * CELLS,)
         self._sorted: tuple[Tensor, Tensor] | None = None
+        self._stores: dict[str, Tensor] = {}  # backing tensors of the arrays (spslam.rowstore)
 
     def __len__(self) -> int:
         return int(self.keys.numel())
@@ -65,16 +68,21 @@ class VoxelIndex:
         _, found = self._find_blocks(blocks)
         fresh = torch.unique(blocks[~found])
         if fresh.numel():
-            self._block_keys = torch.cat([self._block_keys, fresh])
-            self._slots = torch.cat([self._slots, self._slots.new_full((fresh.numel() * _CELLS,),
-                                                                        -1)])
+            self._block_keys = self._append("block_keys", self._block_keys, fresh)
+            self._slots = self._append("slots", self._slots,
+                                       self._slots.new_full((fresh.numel() * _CELLS,), -1))
             self._sorted_blocks, self._sorted_block_rows = torch.sort(self._block_keys)
         block_rows, _ = self._find_blocks(blocks)
         self._slots[block_rows * _CELLS + cell] = torch.arange(
             first, first + keys.numel(), dtype=torch.int32, device=self.device)
-        self.keys = torch.cat([self.keys, keys])
-        self.rows = torch.cat([self.rows, rows])
+        self.keys = self._append("keys", self.keys, keys)
+        self.rows = self._append("rows", self.rows, rows)
         self._sorted = None
+
+    def _append(self, name: str, current: Tensor, new: Tensor) -> Tensor:
+        """``torch.cat([current, new])`` into the spare rows of its backing tensor."""
+        self._stores[name], grown = append_rows(self._stores.get(name), current, new)
+        return grown
 
     def _find_blocks(self, blocks: Tensor) -> tuple[Tensor, Tensor]:
         """Rows (0 where missing) and found flags of block keys."""
