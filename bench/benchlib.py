@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import re
 import shutil
+import subprocess
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -254,6 +256,34 @@ def case_runs(case: dict, split: Split | None, runs: tuple,
     return [(case, seed, None) for seed in each]
 
 
+def machine() -> dict:
+    """The CPU model (from /proc/cpuinfo where there is one) and the cores this process sees:
+    timings compare only on one machine kind."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+            else os.cpu_count()}
+
+
+def code_revision() -> str:
+    """This checkout's commit (short), with ``+dirty`` where tracked files differ from it;
+    ``unknown`` outside a git checkout."""
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, text=True,
+                             capture_output=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=HERE, text=True, capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return rev + ("+dirty" if dirty.strip() else "")
+
+
 def write_results(out: Path, prefix: str, benchmark: str, tag: str, rows: list[dict],
                   table: Callable[[list[dict]], str], **extra) -> Path:
     """Write ``<prefix><date>-<host><tag>.json`` (the rows, with ``extra`` fields) and ``.md``
@@ -261,10 +291,16 @@ def write_results(out: Path, prefix: str, benchmark: str, tag: str, rows: list[d
     stamp = time.strftime("%Y-%m-%d")
     out.mkdir(parents=True, exist_ok=True)
     base = out / f"{prefix}{stamp}-{platform.node()}{tag}"
-    report = {"benchmark": benchmark, "date": stamp, "host": platform.node(), **extra,
+    m = machine()
+    taken = {"finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "machine": m,
+             "code": code_revision()}
+    report = {"benchmark": benchmark, "date": stamp, "host": platform.node(), **extra, **taken,
               "results": rows}
     result_file(base, ".json").write_text(json.dumps(report, indent=2) + "\n")
-    result_file(base, ".md").write_text(table(rows))
+    when = f"{extra['started_utc']} to " if "started_utc" in extra else "finished "
+    result_file(base, ".md").write_text(
+        table(rows).rstrip("\n") + f"\n\nTaken {when}{taken['finished_utc']} on {m['cpu']} "
+        f"({m['cores']} cores), code {taken['code']}.\n")
     print(table(rows))
     print(f"written to {base}.json / .md")
     return base
@@ -277,6 +313,7 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     and ``.md`` into the results folder."""
     ap = bench_parser(doc, split=True)
     args = ap.parse_args()
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     split, split_runs = split_runs_of(ap, args)
     all_cases = cases(args.quick)
     names = args.case or list(all_cases)
@@ -301,7 +338,7 @@ def bench_main(doc: str, benchmark: str, prefix: str,
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     tag = result_tag(args.quick, args.case or [], args.seeds or [], args.sets, args.split)
-    extra: dict = {"quick": args.quick}
+    extra: dict = {"quick": args.quick, "started_utc": started}
     note = ""
     if split is not None:
         extra["split"] = {"name": split.name, "family": split.family, "tuning": split.tuning,

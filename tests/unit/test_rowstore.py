@@ -16,7 +16,7 @@ def test_append_rows_equals_concatenation(dtype, row):
     ref = torch.zeros((0,) + row, dtype=dtype)
     cur, store = ref.clone(), None
     ptrs = set()
-    for step in range(40):
+    for _ in range(40):
         m = int(torch.randint(0, 400, (1,), generator=g))
         new = (torch.randn((m,) + row, generator=g) * 100).to(dtype)
         ref = torch.cat([ref, new])
