@@ -319,6 +319,12 @@ class MappingConfig(Checked):
     """Damp each selected frame's translation steps along the directions its surfaces barely
     face, as ``tracking.weak_geometry`` does in tracking (same threshold meaning): mapping's
     joint pose updates slid those frames along the walls too. 0: off (the paper)."""
+    pose_settle: NonNegInt = 0
+    """Frames after which a selected frame's pose steps shrink: a frame ``a`` frames older than
+    the current one moves by ``min(1, pose_settle / a)`` times the step the optimiser took
+    (rotation and translation), so that old frames, already mapped many times, stop taking the
+    full step of a fresh optimiser on a few rays each. 0: off (the paper: every selected pose
+    takes the full step)."""
     strategy: Literal["pixeldb", "keyframe"] = "pixeldb"
     """'pixeldb' (the paper's) or 'keyframe' (the KF-strategy ablation)."""
     keyframe_every: PosInt = 4

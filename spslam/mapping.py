@@ -58,11 +58,13 @@ class JointOptimisation:
         anchor_first: keep frame 0's pose fixed.
         damp: (F, 3, 3) filters of each frame's translation steps (``mapping.weak_geometry``,
             :func:`spslam.constraint.step_filter`), or None.
+        step_scale: (F,) factors of each frame's pose steps (``mapping.pose_settle``), or None.
     """
 
     def __init__(self, field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor,
                  cfg: Config, pixels: int, lr: LearningRates, optimise_poses: bool = True,
-                 anchor_first: bool = True, damp: Tensor | None = None):
+                 anchor_first: bool = True, damp: Tensor | None = None,
+                 step_scale: Tensor | None = None):
         self.field, self.pixeldb, self.K, self.cfg = field, pixeldb, K, cfg
         self.frame_ids = frame_ids.to(torch.int64).cpu()
         self.movable = (self.frame_ids != 0) | (not anchor_first)
@@ -73,6 +75,8 @@ class JointOptimisation:
         self.fixed = poses[self.frame_ids].detach()
         self.damp = None if damp is None or self.pose_param is None else \
             damp[self.movable.to(damp.device)].to(self.pose_param)
+        self.step_scale = None if step_scale is None or self.pose_param is None else \
+            step_scale[self.movable.to(step_scale.device)].to(self.pose_param)[:, None]
         groups = field.param_groups(lr)
         if self.pose_param is not None:
             groups.append({"name": "poses", "params": [self.pose_param], "lr": lr.pose})
@@ -115,15 +119,22 @@ class JointOptimisation:
 
     def _damped_step(self) -> None:
         """The optimiser's step; with ``damp``, each frame's translation moves by its filter
-        times the step the optimiser took."""
-        if self.damp is None or self.pose_param is None:
+        times the step the optimiser took; with ``step_scale``, each frame's pose (translation
+        and quaternion) by its factor times that step."""
+        if self.pose_param is None or self.damp is None and self.step_scale is None:
             self.optimizer.step()
             return
-        before = self.pose_param.detach()[:, :3].clone()
+        scale = self.step_scale
+        before = self.pose_param.detach()[:, :3 if scale is None else 7].clone()
         self.optimizer.step()
         with torch.no_grad():
-            step = self.pose_param[:, :3] - before
-            self.pose_param[:, :3] = before + (self.damp @ step[:, :, None])[:, :, 0]
+            if scale is not None:
+                step = (self.pose_param - before) * scale
+                self.pose_param.copy_(before + step)
+                before = before[:, :3]
+            if self.damp is not None:
+                step = self.pose_param[:, :3] - before
+                self.pose_param[:, :3] = before + (self.damp @ step[:, :, None])[:, :, 0]
 
     def ray_loss(self, fidx: Tensor, uv: Tensor, rgb: Tensor, depth: Tensor, z: Tensor
                  ) -> Callable[[int, int], Tensor]:
@@ -201,7 +212,8 @@ class JointOptimisation:
 
 def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tensor, cfg: Config,
              gen: torch.Generator, iters: int | None = None, optimise_poses: bool = True,
-             timers: Timers = NULL_TIMERS, damp: Tensor | None = None) -> MapResult:
+             timers: Timers = NULL_TIMERS, damp: Tensor | None = None,
+             step_scale: Tensor | None = None) -> MapResult:
     """Run ``iters`` (default ``cfg.mapping.iters``) joint iterations with a fresh optimiser and
     the mapping learning rates; updates ``poses`` in place.
 
@@ -212,10 +224,11 @@ def map_step(field, poses: Tensor, frame_ids: Tensor, pixeldb: PixelDB, K: Tenso
         K: (3, 3) intrinsics; gen: CPU generator of pixel and sample draws.
         timers: where each iteration's forward, backward and optimiser times go.
         damp: (F, 3, 3) filters of the frames' translation steps, or None.
+        step_scale: (F,) factors of the frames' pose steps, or None.
     """
     iters = cfg.mapping.iters if iters is None else iters
     joint = JointOptimisation(field, poses, frame_ids, pixeldb, K, cfg, cfg.mapping.pixels,
-                              cfg.mapping.lr, optimise_poses, damp=damp)
+                              cfg.mapping.lr, optimise_poses, damp=damp, step_scale=step_scale)
     values = []
     for _ in range(iters):
         loss = joint.iteration(gen, timers)

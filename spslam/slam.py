@@ -389,8 +389,18 @@ class SpSlam:
         res = map_step(self.field, self.poses, ids, self.pixeldb, self.K, self.cfg, self.gen,
                        iters=iters,
                        optimise_poses=self.cfg.tracking.enabled and mc.optimise_poses,
-                       timers=self.timers, damp=self._map_damp(ids))
+                       timers=self.timers, damp=self._map_damp(ids),
+                       step_scale=self._map_step_scale(k, ids))
         return len(res.losses), (res.losses[-1] if res.losses else float("nan"))
+
+    def _map_step_scale(self, k: int, ids: Tensor) -> Tensor | None:
+        """``mapping.pose_settle``'s (F,) factors of the pose steps of frames ``ids`` at frame
+        ``k``, or None (off)."""
+        settle = self.cfg.mapping.pose_settle
+        if settle <= 0 or ids.numel() == 0:
+            return None
+        age = (k - ids.cpu().to(torch.float64)).clamp_min(1.0)
+        return (settle / age).clamp_max(1.0).to(self.poses.device, self.poses.dtype)
 
     # ---------------------------------------------------------------------------------- state
     def state_dict(self) -> dict:

@@ -61,6 +61,7 @@ mapping:
   n_random: 90
   covis_threshold: 0.10
   weak_geometry: 0.01      # mapping damps those frames' pose steps too (the paper: 0, off)
+  pose_settle: 0           # old frames' pose steps shrink (off: measured, README "Defaults, measured")
   lr:
     embed: 0.004
     plane: 0.004

@@ -135,3 +135,38 @@ def test_mapping_with_damping_keeps_each_frames_start_along_its_zeroed_direction
     assert float(free[1, 0]) != float(start[1, 0])
     assert not torch.equal(held[1, 1:3], start[1, 1:3])  # its other axes did
     assert not torch.equal(held[2:, :3], start[2:, :3])  # and the other frames
+
+
+def test_mapping_step_scale_shrinks_each_frames_pose_step(slammed):
+    from spslam.mapping import JointOptimisation
+
+    cfg, K6, slam = _setup(slammed, ["mapping.pose_settle=2"])
+    ids = torch.arange(slam.num_frames)
+    n = len(ids)
+    scale = torch.ones(n)
+    scale[2], scale[3] = 0.0, 0.5  # frame 2 held, frame 3 half steps
+
+    def run(s):
+        joint = JointOptimisation(slam.field, slam.poses.clone(), ids, slam.pixeldb, K6, cfg,
+                                  cfg.mapping.pixels, cfg.mapping.lr, step_scale=s)
+        joint.iteration(torch.Generator().manual_seed(4))  # one step: Adam's first, same rays
+        return joint.pose_param.detach()  # rows of frames 1..N-1 (frame 0 is fixed)
+
+    start = slam.poses[1:].detach()
+    free, scaled = run(None), run(scale)
+    assert torch.equal(scaled[1], start[1])  # frame 2 did not move
+    assert not torch.equal(free[1], start[1])
+    assert torch.allclose(scaled[2] - start[2], 0.5 * (free[2] - start[2]), atol=1e-7)
+    assert torch.allclose(scaled[3:], free[3:], atol=1e-7)
+    # mapping.pose_settle's factors: min(1, settle / age)
+    got = slam._map_step_scale(10, torch.tensor([0, 4, 8, 9]))
+    assert torch.allclose(got, torch.tensor([0.2, 1 / 3, 1.0, 1.0]))
+    assert with_settle_off(slam)._map_step_scale(10, torch.tensor([0, 4])) is None
+
+
+def with_settle_off(slam):
+    """The same SLAM object read with ``mapping.pose_settle`` off."""
+    from dataclasses import replace
+
+    slam.cfg = replace(slam.cfg, mapping=replace(slam.cfg.mapping, pose_settle=0))
+    return slam
